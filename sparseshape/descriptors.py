@@ -1,0 +1,93 @@
+"""Heat kernel signatures: plain HKS at given times, and the paper's I-HKS with adaptive times (§3.3)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sparseshape.errors import SpectrumError
+
+LN10 = float(np.log(10.0))
+
+
+def hks(eigenvalues: np.ndarray, eigenvectors: np.ndarray, times: np.ndarray) -> np.ndarray:
+    """Heat kernel signature ``h(x, t) = sum_k exp(-lambda_k t) phi_k(x)^2`` (paper eq. 2; Sun et al. 2009).
+
+    Parameters
+    ----------
+    eigenvalues : ndarray of shape (k,)
+    eigenvectors : ndarray of shape (n_vertices, k)
+        M-orthonormal columns matched to `eigenvalues`.
+    times : ndarray of shape (n_times,)
+        Positive diffusion times.
+
+    Returns
+    -------
+    ndarray of shape (n_vertices, n_times)
+    """
+    eigenvalues = np.asarray(eigenvalues, dtype=np.float64)
+    eigenvectors = np.asarray(eigenvectors, dtype=np.float64)
+    times = np.asarray(times, dtype=np.float64)
+    if eigenvectors.ndim != 2 or eigenvectors.shape[1] != eigenvalues.shape[0]:
+        raise ValueError(
+            f"eigenvectors must have shape (n, {eigenvalues.shape[0]}), got {eigenvectors.shape}"
+        )
+    if times.ndim != 1 or not np.all(times > 0):
+        raise ValueError(f"times must be a 1-d array of positive values, got {times!r}")
+    return (eigenvectors * eigenvectors) @ np.exp(-np.outer(eigenvalues, times))
+
+
+def ihks_times(eigenvalues: np.ndarray, n_times: int = 10, window: float = 0.1) -> np.ndarray:
+    """The I-HKS diffusion times of paper eq. 5.
+
+    ``t_min = 4 ln 10 / lambda_max`` and ``t_max = 4 ln 10 / lambda_1``, with ``lambda_1`` the first non-zero and
+    ``lambda_max`` the largest of the given eigenvalues. (The paper prints the two swapped; Sun et al. and the
+    paper's own intent, "small time is more appropriate", fix the order: see docs/method.md.) Then ``n_times``
+    log-spaced times from ``t_start = t_min`` to ``t_end = t_min + window * (t_max - t_min)``, ``window = 1/10``.
+
+    Parameters
+    ----------
+    eigenvalues : ndarray of shape (k,)
+        Ascending, starting with the zero eigenvalue of a connected mesh.
+    n_times : int
+    window : float
+        Fraction of ``[t_min, t_max]`` the times span (the paper: 0.1).
+
+    Returns
+    -------
+    ndarray of shape (n_times,)
+    """
+    eigenvalues = np.asarray(eigenvalues, dtype=np.float64)
+    if n_times < 2:
+        raise ValueError(f"n_times must be >= 2, got {n_times}")
+    if not 0 < window <= 1:
+        raise ValueError(f"window must be in (0, 1], got {window}")
+    positive = eigenvalues[eigenvalues > 1e-12 * max(float(eigenvalues.max(initial=0.0)), 1e-300)]
+    if positive.size < 2:
+        raise SpectrumError(
+            f"need at least two non-zero eigenvalues for adaptive times, got {positive.size} of {eigenvalues.size}"
+        )
+    lambda_first, lambda_max = float(positive.min()), float(positive.max())
+    t_min = 4.0 * LN10 / lambda_max
+    t_max = 4.0 * LN10 / lambda_first
+    t_end = t_min + window * (t_max - t_min)
+    return np.logspace(np.log10(t_min), np.log10(t_end), n_times)
+
+
+def ihks(eigenvalues: np.ndarray, eigenvectors: np.ndarray, n_times: int = 10, window: float = 0.1) -> np.ndarray:
+    """I-HKS descriptors of every vertex: HKS at `ihks_times`, each row scaled to unit L2 norm (paper eq. 3).
+
+    Boundary exclusion is the caller's job (see `sparseshape.pipeline`), so that the rows stay aligned with the
+    mesh's vertices.
+
+    Returns
+    -------
+    ndarray of shape (n_vertices, n_times), float64
+    """
+    signature = hks(eigenvalues, eigenvectors, ihks_times(eigenvalues, n_times, window))
+    return unit_rows(signature)
+
+
+def unit_rows(values: np.ndarray) -> np.ndarray:
+    """Scale each row to unit L2 norm; all-zero rows stay zero."""
+    norms = np.linalg.norm(values, axis=1, keepdims=True)
+    return np.divide(values, norms, out=np.zeros_like(values), where=norms > 0)

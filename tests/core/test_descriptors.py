@@ -1,0 +1,70 @@
+"""HKS and I-HKS: definition, adaptive times, unit norm, invariance to rigid motion and scale."""
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from sparseshape.descriptors import LN10, hks, ihks, ihks_times
+from sparseshape.errors import SpectrumError
+from sparseshape.spectrum import eigenpairs, laplacian
+
+
+def spectrum_of(vertices, faces, k=100):
+    return eigenpairs(*laplacian(vertices, faces), k=k)
+
+
+@pytest.fixture(scope="module")
+def bumpy():
+    """A sphere with low-frequency bumps: no symmetric degeneracies, so descriptors vary over the surface."""
+    s = trimesh.creation.icosphere(subdivisions=3)
+    v = s.vertices
+    radius = 1 + 0.2 * v[:, 0] * v[:, 1] + 0.15 * np.sin(3 * v[:, 2]) + 0.1 * v[:, 0]
+    return v * radius[:, None], np.asarray(s.faces)
+
+
+def test_hks_matches_its_definition():
+    rng = np.random.default_rng(0)
+    values = np.sort(rng.uniform(0, 10, 6))
+    vectors = rng.standard_normal((4, 6))
+    times = np.array([0.1, 1.0])
+    expected = np.array([[sum(np.exp(-values[k] * t) * vectors[x, k] ** 2 for k in range(6)) for t in times]
+                         for x in range(4)])
+    np.testing.assert_allclose(hks(values, vectors, times), expected)
+    with pytest.raises(ValueError, match="positive"):
+        hks(values, vectors, np.array([0.0, 1.0]))
+    with pytest.raises(ValueError, match="shape"):
+        hks(values, vectors[:, :3], times)
+
+
+def test_ihks_times_follow_eq5_with_the_documented_order():
+    values = np.array([0.0, 2.0, 5.0, 40.0])
+    times = ihks_times(values, n_times=10)
+    t_min, t_max = 4 * LN10 / 40.0, 4 * LN10 / 2.0
+    assert times[0] == pytest.approx(t_min)
+    assert times[-1] == pytest.approx(t_min + (t_max - t_min) / 10)
+    np.testing.assert_allclose(np.diff(np.log10(times)), np.log10(times[1] / times[0]))
+
+
+def test_ihks_times_need_a_positive_spectrum():
+    with pytest.raises(SpectrumError, match="non-zero"):
+        ihks_times(np.array([0.0, 0.0, 1.0]))
+
+
+def test_ihks_is_unit_norm_and_positive(bumpy):
+    values, vectors = spectrum_of(*bumpy)
+    descriptors = ihks(values, vectors)
+    assert descriptors.shape == (len(bumpy[0]), 10)
+    np.testing.assert_allclose(np.linalg.norm(descriptors, axis=1), 1.0, rtol=1e-12)
+    assert np.all(descriptors > 0)
+    # the descriptor varies over the bumpy surface: not one repeated vector
+    assert np.ptp(descriptors[:, -1]) > 1e-3
+
+
+def test_ihks_is_invariant_to_rotation_translation_and_scale(bumpy):
+    vertices, faces = bumpy
+    reference = ihks(*spectrum_of(vertices, faces))
+    rotation = Rotation.from_euler("xyz", [0.3, -1.1, 2.0]).as_matrix()
+    moved = 7.5 * vertices @ rotation.T + np.array([3.0, -2.0, 100.0])
+    transformed = ihks(*spectrum_of(moved, faces))
+    assert np.abs(transformed - reference).max() < 1e-6

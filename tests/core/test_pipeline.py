@@ -1,0 +1,132 @@
+"""describe(): descriptors + dictionary end to end; parameters, bad input, and real pose pairs."""
+
+import csv
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from sparseshape import InvalidMeshError, Params, PRESETS, describe, describe_query, distance, load_mesh
+from sparseshape.mesh import clean_mesh
+
+DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+FAST = Params(max_iter=60)
+
+
+def cut_sphere(subdivisions=3):
+    s = trimesh.creation.icosphere(subdivisions=subdivisions)
+    keep = s.triangles_center[:, 2] < 0.6
+    return clean_mesh(s.vertices, s.faces[keep])
+
+
+def test_describe_excludes_the_boundary_band_and_learns_a_dictionary():
+    mesh = cut_sphere()
+    result = describe(mesh, FAST)
+    excluded = mesh.excluded_vertices
+    assert result.descriptors.shape == (int((~excluded).sum()), 10)
+    assert result.descriptors.dtype == np.float32
+    np.testing.assert_array_equal(result.kept_vertices, np.flatnonzero(~excluded))
+    assert result.boundary_vertices_excluded == int(excluded.sum()) > 0
+    np.testing.assert_allclose(np.linalg.norm(result.descriptors, axis=1), 1.0, rtol=1e-5)
+    assert result.dictionary.shape == (10, 12) and result.dictionary.dtype == np.float32
+    assert 0 <= result.training_error < 1e-2
+    assert result.params_version == FAST.version
+    assert {"laplacian", "eigenpairs", "descriptors", "ksvd"} <= set(result.timings)
+
+
+def test_describe_query_has_no_dictionary():
+    result = describe_query(cut_sphere())
+    assert result.dictionary is None and result.training_error is None
+    assert result.n_descriptors > 12
+
+
+def test_boundary_rings_widen_the_exclusion():
+    mesh = cut_sphere()
+    narrow = describe_query(mesh, Params(boundary_rings=1))
+    wide = describe_query(mesh, Params(boundary_rings=3))
+    assert wide.n_descriptors < narrow.n_descriptors
+
+
+def test_same_seed_same_bytes_other_seed_other_dictionary():
+    mesh = cut_sphere()
+    first, again = describe(mesh, FAST), describe(mesh, FAST)
+    assert first.dictionary.tobytes() == again.dictionary.tobytes()
+    other = describe(mesh, replace(FAST, seed=1))
+    assert other.dictionary.tobytes() != first.dictionary.tobytes()
+
+
+def test_params_version_is_stable_and_tracks_every_parameter():
+    assert Params().version == Params().version == PRESETS["paper"].version
+    assert replace(Params(), preset="renamed").version == Params().version
+    for change in [dict(sparsity=3), dict(n_atoms=24), dict(max_iter=10), dict(laplacian="cotangent"),
+                   dict(boundary_rings=2), dict(seed=4), dict(time_window=0.2)]:
+        assert replace(Params(), **change).version != Params().version, change
+    with pytest.raises(ValueError, match="sparsity"):
+        Params(sparsity=0)
+    with pytest.raises(ValueError, match="laplacian"):
+        Params(laplacian="magic")
+
+
+def test_paper_preset_holds_the_papers_parameters():
+    paper = PRESETS["paper"]
+    assert (paper.n_eigenpairs, paper.n_times, paper.time_window, paper.n_atoms, paper.sparsity,
+            paper.max_iter, paper.boundary_rings) == (100, 10, 0.1, 12, 2, 1000, 1)
+
+
+def strip(n=12):
+    """A flat strip two triangles wide: every vertex is on the boundary."""
+    xs = np.arange(n, dtype=float)
+    vertices = np.concatenate([np.c_[xs, np.zeros(n), np.zeros(n)], np.c_[xs, np.ones(n), np.zeros(n)]])
+    faces = [[i, i + 1, n + i] for i in range(n - 1)] + [[i + 1, n + i + 1, n + i] for i in range(n - 1)]
+    return vertices, np.array(faces)
+
+
+@pytest.mark.parametrize(
+    "build, message",
+    [
+        (lambda: clean_mesh(*strip()), "boundary"),
+        (lambda: clean_mesh(np.eye(3), np.array([[0, 1, 2]])), "vertices"),
+        (lambda: clean_mesh(trimesh.creation.box().vertices[:5], np.array([[0, 1, 2], [1, 2, 3], [2, 3, 4]])),
+         "vertices"),
+    ],
+)
+def test_meshes_too_small_or_all_boundary_are_rejected(build, message):
+    with pytest.raises(InvalidMeshError, match=message):
+        describe(build(), FAST)
+
+
+def test_two_disjoint_spheres_describe_the_larger():
+    big = trimesh.creation.icosphere(subdivisions=3, radius=1.0)
+    small = trimesh.creation.icosphere(subdivisions=2, radius=0.3).apply_translation([5, 0, 0])
+    both = trimesh.util.concatenate([big, small])
+    result = describe(load_mesh(both.export(file_type="ply"), "ply"), FAST)
+    assert result.n_vertices == len(big.vertices)
+    assert result.components_removed == 1
+
+
+def sumner_pairs():
+    labels = DATA / "sumner_poses" / "labels.csv"
+    if not labels.exists():
+        pytest.skip(f"real meshes not present at {labels.parent} (licensed data, not shipped)")
+    rows = list(csv.DictReader(labels.open()))
+    chosen = {}
+    for row in rows:
+        chosen.setdefault(row["class"], [])
+        if len(chosen[row["class"]]) < 2:
+            chosen[row["class"]].append(DATA / "sumner_poses" / "meshes" / row["file"])
+    return {label: chosen[label] for label in ("cat", "horse", "elephant")}
+
+
+@pytest.mark.slow
+def test_real_pose_pairs_of_one_class_score_closer_than_other_classes():
+    pairs = sumner_pairs()
+    params = Params(max_iter=200)
+    described = {label: [describe(load_mesh(path), params) for path in paths] for label, paths in pairs.items()}
+    for label, (database, query) in described.items():
+        same = distance(database.dictionary, query.descriptors)
+        for other, (other_database, _) in described.items():
+            if other != label:
+                cross = distance(other_database.dictionary, query.descriptors)
+                assert same < cross, f"{label} query: own class {same:.3g} vs {other} {cross:.3g}"
