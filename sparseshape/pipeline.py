@@ -9,6 +9,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
 
+from sparseshape.capping import cap_holes
 from sparseshape.descriptors import ihks
 from sparseshape.errors import InvalidMeshError
 from sparseshape.mesh import Mesh, grow_mask
@@ -51,6 +52,9 @@ class Params:
     laplacian : {"robust", "cotangent"}
     coding : {"greedy", "exact"}
         Sparse coding used for scoring: greedy OMP (paper) or the best support by enumeration (T <= 2).
+    cap_holes : bool
+        Close boundary loops with a smooth cap before computing the spectrum (not in the paper; see
+        `sparseshape.capping`). The caps' vertices never contribute descriptors.
     """
 
     preset: str = "paper"
@@ -65,6 +69,7 @@ class Params:
     seed: int = 0
     laplacian: str = "robust"
     coding: str = "greedy"
+    cap_holes: bool = False
 
     def __post_init__(self) -> None:
         checks = [
@@ -179,8 +184,14 @@ def describe_query(mesh: Mesh, params: Params | None = None) -> ShapeDescription
             f"the mesh has {mesh.n_vertices} vertices after cleaning; at least {MIN_VERTICES} are needed"
         )
     timings: dict[str, float] = {}
+    vertices, faces = mesh.vertices, mesh.faces
+    if params.cap_holes and mesh.boundary_vertices.any():
+        started = time.perf_counter()
+        capped = cap_holes(vertices, faces)
+        vertices, faces = capped.vertices, capped.faces
+        timings["capping"] = time.perf_counter() - started
     started = time.perf_counter()
-    L, M = laplacian(mesh.vertices, mesh.faces, params.laplacian)
+    L, M = laplacian(vertices, faces, params.laplacian)
     timings["laplacian"] = time.perf_counter() - started
 
     started = time.perf_counter()
@@ -188,7 +199,8 @@ def describe_query(mesh: Mesh, params: Params | None = None) -> ShapeDescription
     timings["eigenpairs"] = time.perf_counter() - started
 
     started = time.perf_counter()
-    all_descriptors = ihks(eigenvalues, eigenvectors, params.n_times, params.time_window)
+    # rows past n_vertices belong to cap vertices and are never kept
+    all_descriptors = ihks(eigenvalues, eigenvectors[: mesh.n_vertices], params.n_times, params.time_window)
     excluded = grow_mask(mesh.faces, mesh.boundary_vertices, rings=params.boundary_rings)
     kept_vertices = np.flatnonzero(~excluded)
     timings["descriptors"] = time.perf_counter() - started

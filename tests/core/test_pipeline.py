@@ -130,3 +130,13 @@ def test_real_pose_pairs_of_one_class_score_closer_than_other_classes():
             if other != label:
                 cross = distance(other_database.dictionary, query.descriptors)
                 assert same < cross, f"{label} query: own class {same:.3g} vs {other} {cross:.3g}"
+
+
+def test_capping_keeps_descriptors_on_original_vertices_only():
+    mesh = cut_sphere()
+    plain = describe_query(mesh, Params())
+    capped = describe_query(mesh, Params(cap_holes=True))
+    np.testing.assert_array_equal(capped.kept_vertices, plain.kept_vertices)
+    assert capped.n_vertices == mesh.n_vertices
+    assert "capping" in capped.timings
+    assert not np.allclose(capped.descriptors, plain.descriptors)  # the spectrum changed

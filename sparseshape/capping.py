@@ -1,0 +1,207 @@
+"""Closing the holes of a partial mesh before its spectrum is computed (a lever beyond the paper, issue 8).
+
+A cut changes the Laplace-Beltrami spectrum of the whole shape, and so every HKS value, not only those near the cut.
+Capping each boundary loop with a smooth membrane makes the surface closed again, so the spectrum of a partial shape
+is closer to that of its complete version. The cap's own vertices never contribute descriptors.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sparseshape.mesh import boundary_edges
+
+
+@dataclass(frozen=True, eq=False)
+class CappedMesh:
+    """A mesh with its holes closed.
+
+    Attributes
+    ----------
+    vertices : ndarray of shape (n_vertices + n_cap_vertices, 3)
+        The original vertices first, in their original order, then the caps' vertices.
+    faces : ndarray of shape (n_faces + n_cap_faces, 3)
+        The original faces first, then the caps' faces.
+    n_original_vertices : int
+    loops : list of ndarray
+        Each boundary loop's vertex indices, in order.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    n_original_vertices: int
+    loops: list[np.ndarray]
+
+    @property
+    def cap_vertices(self) -> np.ndarray:
+        """Bool ndarray of shape (n_vertices,): True for vertices the caps added."""
+        mask = np.zeros(len(self.vertices), dtype=bool)
+        mask[self.n_original_vertices :] = True
+        return mask
+
+
+def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
+    """The closed loops formed by the boundary edges, each as an ordered array of vertex indices.
+
+    Robust to several holes, to boundary vertices shared by two loops (a "pinch": the walk is split into simple
+    loops at repeated vertices), and to inconsistent face orientation (the walk is over undirected edges). Open
+    chains that do not close (possible only on broken input) are dropped.
+    """
+    edges = boundary_edges(np.asarray(faces))
+    if len(edges) == 0:
+        return []
+    neighbours: dict[int, list[int]] = {}
+    for a, b in edges.tolist():
+        neighbours.setdefault(a, []).append(b)
+        neighbours.setdefault(b, []).append(a)
+    unused = {(min(a, b), max(a, b)) for a, b in edges.tolist()}
+    loops: list[np.ndarray] = []
+    for a, b in edges.tolist():
+        if (a, b) not in unused:
+            continue
+        walk = _walk(a, b, neighbours, unused)
+        if walk is not None:
+            loops.extend(_split_at_repeats(walk))
+    return [loop for loop in loops if len(loop) >= 3]
+
+
+def _walk(start: int, nxt: int, neighbours: dict[int, list[int]], unused: set[tuple[int, int]]) -> list[int] | None:
+    unused.discard((min(start, nxt), max(start, nxt)))
+    walk = [start]
+    current = nxt
+    while current != start:
+        walk.append(current)
+        candidates = [v for v in neighbours[current] if (min(current, v), max(current, v)) in unused]
+        if not candidates:
+            return None  # an open chain: the boundary does not close here
+        # Prefer returning to the start, so a pinch vertex does not swallow a neighbouring loop.
+        following = start if start in candidates else candidates[0]
+        unused.discard((min(current, following), max(current, following)))
+        current = following
+    return walk
+
+
+def _split_at_repeats(walk: list[int]) -> list[np.ndarray]:
+    loops: list[np.ndarray] = []
+    stack: list[int] = []
+    position: dict[int, int] = {}
+    for vertex in walk:
+        if vertex in position:
+            start = position[vertex]
+            loops.append(np.array(stack[start:], dtype=np.int64))
+            for removed in stack[start + 1 :]:
+                position.pop(removed, None)
+            del stack[start + 1 :]
+        else:
+            position[vertex] = len(stack)
+            stack.append(vertex)
+    loops.append(np.array(stack, dtype=np.int64))
+    return loops
+
+
+def cap_holes(vertices: np.ndarray, faces: np.ndarray, smoothing_iterations: int = 30) -> CappedMesh:
+    """Close every boundary loop with a smooth membrane of concentric rings.
+
+    Each loop gets rings of new vertices spaced about one boundary edge length apart, shrinking towards the loop's
+    centroid, joined by triangle strips and a final fan. The inner vertices are then relaxed by umbrella
+    (Laplacian) smoothing with the loop fixed, which approximates a minimal, membrane-like surface rather than the
+    flat cone of a single fan. Triangle loops get one triangle. Cap faces are oriented consistently with the face
+    next to each boundary edge.
+
+    Parameters
+    ----------
+    vertices : ndarray of shape (n_vertices, 3)
+    faces : ndarray of shape (n_faces, 3)
+    smoothing_iterations : int
+        Umbrella-smoothing sweeps over the cap's inner vertices (0: keep the straight rings).
+
+    Returns
+    -------
+    CappedMesh
+    """
+    vertices = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    loops = boundary_loops(faces)
+    directed = _directed_boundary(faces)
+    new_vertices: list[np.ndarray] = [vertices]
+    new_faces: list[np.ndarray] = [faces]
+    next_index = len(vertices)
+    cap_blocks: list[tuple[np.ndarray, np.ndarray]] = []
+    for loop in loops:
+        loop = _orient(loop, directed)
+        ring_vertices, cap_faces, inner = _ring_cap(vertices, loop, next_index)
+        new_vertices.append(ring_vertices)
+        new_faces.append(cap_faces)
+        cap_blocks.append((inner, cap_faces))
+        next_index += len(ring_vertices)
+    all_vertices = np.concatenate(new_vertices)
+    all_faces = np.concatenate(new_faces)
+    for inner, cap_faces in cap_blocks:
+        _smooth(all_vertices, cap_faces, inner, smoothing_iterations)
+    return CappedMesh(vertices=all_vertices, faces=all_faces, n_original_vertices=len(vertices), loops=loops)
+
+
+def _directed_boundary(faces: np.ndarray) -> set[tuple[int, int]]:
+    half_edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    boundary = {tuple(e) for e in boundary_edges(faces).tolist()}
+    return {(a, b) for a, b in half_edges.tolist() if (min(a, b), max(a, b)) in boundary}
+
+
+def _orient(loop: np.ndarray, directed: set[tuple[int, int]]) -> np.ndarray:
+    """Order the loop along its faces' half-edges; cap faces then use each edge reversed, continuing the orientation."""
+    forward = sum((int(a), int(b)) in directed for a, b in zip(loop, np.roll(loop, -1), strict=True))
+    return loop if forward >= len(loop) / 2 else loop[::-1].copy()
+
+
+def _ring_cap(vertices: np.ndarray, loop: np.ndarray, first_new: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    m = len(loop)
+    if m == 3:
+        return np.empty((0, 3)), loop[None, :].copy(), np.empty(0, dtype=np.int64)
+    points = vertices[loop]
+    centroid = points.mean(axis=0)
+    edge_length = float(np.linalg.norm(points - np.roll(points, -1, axis=0), axis=1).mean())
+    radius = float(np.linalg.norm(points - centroid, axis=1).mean())
+    n_rings = int(np.clip(round(radius / max(edge_length, 1e-300)), 1, 30))
+    # ring r (1..n_rings-1) at fraction (1 - r/n_rings) of the way from the centroid to the loop
+    rings = [loop]
+    ring_points = []
+    index = first_new
+    for r in range(1, n_rings):
+        fraction = 1.0 - r / n_rings
+        ring_points.append(centroid + fraction * (points - centroid))
+        rings.append(np.arange(index, index + m))
+        index += m
+    centre_index = index
+    ring_points.append(centroid[None, :])
+    cap_faces = []
+    for outer, inner in zip(rings[:-1], rings[1:], strict=True):
+        for i in range(m):
+            j = (i + 1) % m
+            cap_faces.append((outer[j], outer[i], inner[i]))
+            cap_faces.append((outer[j], inner[i], inner[j]))
+    last = rings[-1]
+    for i in range(m):
+        cap_faces.append((last[(i + 1) % m], last[i], centre_index))
+    new_points = np.concatenate(ring_points)
+    inner_vertices = np.arange(first_new, first_new + len(new_points))
+    return new_points, np.asarray(cap_faces, dtype=np.int64), inner_vertices
+
+
+def _smooth(vertices: np.ndarray, cap_faces: np.ndarray, inner: np.ndarray, iterations: int) -> None:
+    if iterations <= 0 or inner.size == 0:
+        return
+    edges = np.concatenate([cap_faces[:, [0, 1]], cap_faces[:, [1, 2]], cap_faces[:, [2, 0]]])
+    edges = np.unique(np.sort(edges, axis=1), axis=0)
+    local = {int(v): k for k, v in enumerate(inner)}
+    sums_index = np.array([local.get(int(a), -1) for a in edges[:, 0]])
+    other_index = np.array([local.get(int(b), -1) for b in edges[:, 1]])
+    degree = np.zeros(len(inner))
+    np.add.at(degree, sums_index[sums_index >= 0], 1)
+    np.add.at(degree, other_index[other_index >= 0], 1)
+    for _ in range(iterations):
+        sums = np.zeros((len(inner), 3))
+        np.add.at(sums, sums_index[sums_index >= 0], vertices[edges[sums_index >= 0, 1]])
+        np.add.at(sums, other_index[other_index >= 0], vertices[edges[other_index >= 0, 0]])
+        vertices[inner] = sums / np.maximum(degree, 1)[:, None]
