@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
-VENDOR := app/web/static/vendor/three.module.min.js
+VENDOR := app/web/static/vendor/three.module.js
 
 .PHONY: run test venv web lint typecheck pytest browser bench clean
 
@@ -18,12 +18,11 @@ $(STAMP): pyproject.toml
 # three.js comes from the npm registry and is copied next to the page, so the page works offline.
 web: $(VENDOR)
 
-$(VENDOR): app/web/package.json
-	cd app/web && npm install --no-audit --no-fund --silent
+$(VENDOR): app/web/package.json app/web/package-lock.json
+	cd app/web && npm ci --no-audit --no-fund --silent
 	mkdir -p app/web/static/vendor
-	cp app/web/node_modules/three/build/three.module.min.js app/web/static/vendor/
-	cp app/web/node_modules/three/build/three.core.min.js app/web/static/vendor/ 2>/dev/null || true
-	cp app/web/node_modules/three/examples/jsm/controls/OrbitControls.js app/web/static/vendor/
+	cp app/web/node_modules/three/build/three.module.js app/web/node_modules/three/build/three.core.js \
+	   app/web/node_modules/three/examples/jsm/controls/OrbitControls.js app/web/static/vendor/
 	touch $(VENDOR)
 
 run: venv web

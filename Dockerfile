@@ -1,0 +1,42 @@
+# One image for the api, worker and migrate services (see docker-compose.yml).
+# The benchmark meshes under ../shared/data are research-only: they are never copied into this image.
+
+FROM node:20-slim AS web
+WORKDIR /src/app/web
+COPY app/web/package.json app/web/package-lock.json* ./
+RUN npm install --no-audit --no-fund --silent \
+ && mkdir -p /vendor \
+ && cp node_modules/three/build/three.module.min.js /vendor/ \
+ && (cp node_modules/three/build/three.core.min.js /vendor/ 2>/dev/null || true) \
+ && cp node_modules/three/examples/jsm/controls/OrbitControls.js /vendor/
+
+FROM python:3.11-slim
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    SPARSESHAPE_DATA_DIR=/data \
+    OMP_NUM_THREADS=1 \
+    OPENBLAS_NUM_THREADS=1 \
+    MKL_NUM_THREADS=1 \
+    NUMBA_NUM_THREADS=1 \
+    NUMBA_CACHE_DIR=/tmp/numba
+WORKDIR /app
+COPY pyproject.toml README.md* ./
+COPY sparseshape ./sparseshape
+COPY app ./app
+COPY workers ./workers
+COPY migrations ./migrations
+COPY bench ./bench
+COPY --from=web /vendor ./app/web/static/vendor
+RUN rm -rf app/web/node_modules \
+ && pip install . \
+ && useradd --create-home --uid 10001 sparseshape \
+ && mkdir -p /data \
+ && chown sparseshape /data
+USER sparseshape
+VOLUME ["/data"]
+EXPOSE 8000
+HEALTHCHECK --interval=10s --timeout=3s --retries=5 \
+  CMD python -c "import urllib.request,sys; sys.exit(urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=2).status != 200)"
+# the API alone; workers run as their own service (`sparseshape worker`)
+CMD ["sparseshape", "serve", "--host", "0.0.0.0", "--port", "8000", "--workers", "0"]

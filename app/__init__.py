@@ -1,0 +1,1 @@
+"""The sparseshape retrieval service: settings, HTTP API, persistence shared with the workers."""

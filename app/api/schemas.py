@@ -1,0 +1,160 @@
+"""Response models of the API (the OpenAPI schema at /docs is generated from these)."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any
+
+from pydantic import BaseModel, Field
+
+from app.store.models import Job, Shape
+
+
+class ErrorBody(BaseModel):
+    error: str = Field(examples=["NotFound"])
+    detail: str = Field(examples=["shape 42 not found"])
+
+
+def _iso(value: datetime | None) -> str | None:
+    return None if value is None else value.isoformat(timespec="milliseconds") + "Z"
+
+
+class ShapeRecord(BaseModel):
+    id: int
+    name: str
+    label: str | None
+    metadata: dict[str, Any]
+    sha256: str
+    filename: str
+    format: str
+    size_bytes: int
+    status: str = Field(description="queued | processing | ready | failed")
+    error: str | None
+    n_vertices: int | None
+    n_faces: int | None
+    n_descriptors: int | None
+    area: float | None
+    boundary_vertices_excluded: int | None
+    components_removed: int | None
+    training_error: float | None
+    params_version: str | None
+    timings: dict[str, float] | None
+    file_url: str
+    mesh_url: str
+    thumbnail_url: str | None
+    job_id: int | None = None
+    created_at: str
+    updated_at: str
+    duplicate: bool = False
+
+    @classmethod
+    def of(cls, shape: Shape, *, job_id: int | None = None, duplicate: bool = False) -> ShapeRecord:
+        base = f"/v1/shapes/{shape.id}"
+        return cls(
+            id=shape.id,
+            name=shape.name,
+            label=shape.label,
+            metadata=shape.metadata_ or {},
+            sha256=shape.sha256,
+            filename=shape.filename,
+            format=shape.format,
+            size_bytes=shape.size_bytes,
+            status=shape.status,
+            error=shape.error,
+            n_vertices=shape.n_vertices,
+            n_faces=shape.n_faces,
+            n_descriptors=shape.n_descriptors,
+            area=shape.area,
+            boundary_vertices_excluded=shape.boundary_vertices_excluded,
+            components_removed=shape.components_removed,
+            training_error=shape.training_error,
+            params_version=shape.params_version,
+            timings=shape.timings,
+            file_url=f"{base}/file",
+            mesh_url=f"{base}/mesh",
+            thumbnail_url=f"{base}/thumbnail.png" if shape.thumbnail_key else None,
+            job_id=job_id,
+            created_at=_iso(shape.created_at) or "",
+            updated_at=_iso(shape.updated_at) or "",
+            duplicate=duplicate,
+        )
+
+
+class ShapePage(BaseModel):
+    items: list[ShapeRecord]
+    next_cursor: str | None
+
+
+class LabelCount(BaseModel):
+    label: str | None
+    count: int
+    ready: int
+
+
+class MeshBody(BaseModel):
+    vertices: list[list[float]]
+    faces: list[list[int]]
+
+
+class JobRecord(BaseModel):
+    id: int
+    kind: str
+    shape_id: int | None
+    status: str = Field(description="queued | running | done | failed")
+    attempts: int
+    last_error: str | None
+    run_after: str | None
+    created_at: str | None
+    updated_at: str | None
+    finished_at: str | None
+
+    @classmethod
+    def of(cls, job: Job) -> JobRecord:
+        return cls(
+            id=job.id,
+            kind=job.kind,
+            shape_id=job.shape_id,
+            status=job.status,
+            attempts=job.attempts,
+            last_error=job.last_error,
+            run_after=_iso(job.run_after),
+            created_at=_iso(job.created_at),
+            updated_at=_iso(job.updated_at),
+            finished_at=_iso(job.finished_at),
+        )
+
+
+class Match(BaseModel):
+    rank: int
+    shape_id: int
+    name: str
+    label: str | None
+    distance: float
+    thumbnail_url: str | None
+
+
+class Explain(BaseModel):
+    shape_id: int
+    vertices: list[list[float]]
+    faces: list[list[int]]
+    vertex_error: list[float | None]
+
+
+class SearchResponse(BaseModel):
+    matches: list[Match]
+    query: dict[str, Any]
+    database_size: int
+    params_version: str
+    timing_ms: dict[str, float]
+    explain: Explain | None = None
+
+
+class Health(BaseModel):
+    status: str
+
+
+class Readiness(BaseModel):
+    status: str
+    database: str
+    revision: str | None
+    head: str | None

@@ -1,0 +1,135 @@
+"""/v1/search (query by upload) and /v1/shapes/{id}/similar (query by a stored shape)."""
+
+from __future__ import annotations
+
+import time
+from typing import Annotated, Any
+
+import numpy as np
+from fastapi import APIRouter, File, Form, Query, UploadFile
+
+from app.api import compute
+from app.api.deps import Services, ServicesDep, SessionDep
+from app.api.schemas import ErrorBody, Explain, Match, SearchResponse
+from app.api.uploads import detect_format, read_upload, safe_filename
+from app.errors import Conflict, InvalidInput, NotFound
+from app.store.index import IndexSnapshot, top_k
+from app.store.models import ShapeStatus
+from app.store.repositories import ShapeRepository
+
+router = APIRouter(tags=["search"])
+
+_ERRORS: dict[int | str, dict[str, Any]] = {code: {"model": ErrorBody} for code in (404, 413, 415, 422, 503)}
+
+
+def _check_top_k(services: Services, value: int) -> int:
+    if not 1 <= value <= services.settings.top_k_max:
+        raise InvalidInput(f"top_k must be between 1 and {services.settings.top_k_max}, got {value}")
+    return value
+
+
+@router.post("/v1/search", response_model=SearchResponse, responses=_ERRORS)
+def search(
+    services: ServicesDep,
+    file: Annotated[UploadFile, File(description="the query mesh (full or partial)")],
+    top_k: Annotated[int, Form()] = 10,
+    label: Annotated[str | None, Form()] = None,
+    explain: Annotated[
+        int | None, Query(description="a shape id: add per-vertex errors under its dictionary")
+    ] = None,
+) -> SearchResponse:
+    """Database shapes ranked by the mean sparse reconstruction error of the query's descriptors (eq. 9)."""
+    started = time.perf_counter()
+    k = _check_top_k(services, top_k)
+    data = read_upload(file, services.settings.max_upload_bytes)
+    fmt = detect_format(safe_filename(file.filename), data)
+    full = services.index.refresh()
+    candidates = full.select(label=label or None)
+    explain_dictionary = None
+    if explain is not None:
+        position = full.position(explain)
+        if position is None:
+            raise NotFound(f"shape {explain} is not searchable (unknown, not ready, or other parameters)")
+        explain_dictionary = full.dictionaries[position]
+    result = services.pool.run(
+        compute.search_upload, data, fmt, services.params, candidates.dictionaries, explain_dictionary
+    )
+    response = _respond(services, candidates, result, k, result["query"], started)
+    if explain is not None:
+        response.explain = Explain(shape_id=explain, **result["explain"])
+    return response
+
+
+@router.get("/v1/shapes/{shape_id}/similar", response_model=SearchResponse, responses=_ERRORS)
+def similar(
+    services: ServicesDep,
+    session: SessionDep,
+    shape_id: int,
+    top_k: Annotated[int, Query()] = 10,
+    label: str | None = None,
+) -> SearchResponse:
+    """The same ranking, with the stored shape's own descriptors as the query (the shape itself excluded)."""
+    started = time.perf_counter()
+    k = _check_top_k(services, top_k)
+    shape = ShapeRepository(session).get(shape_id)
+    if shape is None:
+        raise NotFound(f"shape {shape_id} not found")
+    if shape.status != ShapeStatus.READY or not shape.descriptors_key:
+        raise Conflict(f"shape {shape_id} is {shape.status}, not ready")
+    descriptors = services.blobs.get_arrays(shape.descriptors_key)["descriptors"]
+    session.close()
+    candidates = services.index.refresh().select(label=label or None, exclude_id=shape_id)
+    result = services.pool.run(
+        compute.score_descriptors, descriptors, services.params, candidates.dictionaries
+    )
+    query = {
+        "shape_id": shape.id,
+        "vertices": shape.n_vertices,
+        "faces": shape.n_faces,
+        "descriptors": int(descriptors.shape[0]),
+        "boundary_vertices_excluded": shape.boundary_vertices_excluded,
+        "components_removed": shape.components_removed,
+        "area": shape.area,
+    }
+    result["describe_s"] = 0.0
+    return _respond(services, candidates, result, k, query, started)
+
+
+def _respond(
+    services: Services,
+    candidates: IndexSnapshot,
+    result: dict[str, Any],
+    k: int,
+    query: dict[str, Any],
+    started: float,
+) -> SearchResponse:
+    distances = np.asarray(result["distances"], dtype=np.float64)
+    # a shape deleted while the query was computed must not come back
+    alive = np.isin(candidates.ids, services.index.snapshot().ids)
+    if not alive.all():
+        candidates, distances = candidates.take(alive), distances[alive]
+    order = top_k(distances, candidates.ids, k)
+    matches = [
+        Match(
+            rank=rank,
+            shape_id=int(candidates.ids[i]),
+            name=str(candidates.names[i]),
+            label=candidates.labels[i],
+            distance=float(distances[i]),
+            thumbnail_url=f"/v1/shapes/{int(candidates.ids[i])}/thumbnail.png"
+            if candidates.thumbnails[i]
+            else None,
+        )
+        for rank, i in enumerate(order, start=1)
+    ]
+    return SearchResponse(
+        matches=matches,
+        query=query,
+        database_size=candidates.size,
+        params_version=services.params.version,
+        timing_ms={
+            "describe": round(result["describe_s"] * 1000, 2),
+            "score": round(result["score_s"] * 1000, 2),
+            "total": round((time.perf_counter() - started) * 1000, 2),
+        },
+    )

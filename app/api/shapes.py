@@ -1,0 +1,197 @@
+"""/v1/shapes: upload, list, get, delete, and the stored file, cleaned mesh and thumbnail of a shape."""
+
+from __future__ import annotations
+
+import logging
+from typing import Annotated, Any
+
+import numpy as np
+from fastapi import APIRouter, File, Form, Query, Response, UploadFile
+from fastapi.responses import JSONResponse
+from sqlalchemy.exc import IntegrityError
+
+from app.api import compute
+from app.api.deps import ServicesDep, SessionDep, WriteAccess
+from app.api.schemas import ErrorBody, MeshBody, ShapePage, ShapeRecord
+from app.api.uploads import detect_format, parse_metadata, read_upload, safe_filename
+from app.errors import InvalidInput, NotFound, PayloadTooLarge
+from app.store.blobs import sha256_hex
+from app.store.models import Shape
+from app.store.repositories import ShapeRepository
+
+log = logging.getLogger("sparseshape.api")
+router = APIRouter(prefix="/v1/shapes", tags=["shapes"])
+
+_ERRORS: dict[int | str, dict[str, Any]] = {404: {"model": ErrorBody}}
+_MEDIA_TYPES = {"glb": "model/gltf-binary", "gltf": "model/gltf+json", "stl": "model/stl", "obj": "model/obj"}
+
+
+def _get_shape(session: SessionDep, shape_id: int) -> Shape:
+    shape = ShapeRepository(session).get(shape_id)
+    if shape is None:
+        raise NotFound(f"shape {shape_id} not found")
+    return shape
+
+
+@router.post(
+    "",
+    status_code=202,
+    response_model=ShapeRecord,
+    dependencies=[WriteAccess],
+    responses={
+        200: {"model": ShapeRecord, "description": "identical content already stored (duplicate: true)"},
+        401: {"model": ErrorBody},
+        413: {"model": ErrorBody},
+        415: {"model": ErrorBody},
+        422: {"model": ErrorBody},
+    },
+)
+def upload_shape(
+    services: ServicesDep,
+    session: SessionDep,
+    file: Annotated[UploadFile, File(description="OFF, OBJ, PLY, STL, GLB or GLTF mesh")],
+    name: Annotated[str | None, Form(max_length=255)] = None,
+    label: Annotated[str | None, Form(max_length=255)] = None,
+    metadata: Annotated[str | None, Form(description="a JSON object")] = None,
+) -> JSONResponse | ShapeRecord:
+    """Store a mesh and queue it for description; ``200`` with ``duplicate: true`` if its content is known."""
+    settings = services.settings
+    data = read_upload(file, settings.max_upload_bytes)
+    filename = safe_filename(file.filename)
+    fmt = detect_format(filename, data)
+    meta = parse_metadata(metadata, settings.max_metadata_bytes)
+    sha = sha256_hex(data)
+
+    repo = ShapeRepository(session)
+    existing = repo.get_by_sha256(sha)
+    if existing is not None:
+        return _duplicate(repo, existing)
+    session.rollback()  # release SQLite's write lock while the mesh is parsed
+
+    sizes = services.pool.run(compute.validate_mesh, data, fmt)  # raises InvalidMeshError -> 422
+    key = services.blobs.put(data)  # durable before the row that names it
+    try:
+        shape, job = repo.create_with_job(
+            name=(name or filename.rsplit(".", 1)[0])[:255],
+            label=label or None,
+            metadata_=meta,
+            sha256=sha,
+            filename=filename,
+            format=fmt,
+            size_bytes=len(data),
+            file_key=key,
+            n_vertices=sizes["n_vertices"],
+            n_faces=sizes["n_faces"],
+        )
+        session.commit()
+    except IntegrityError:  # the same content uploaded concurrently: theirs won
+        session.rollback()
+        existing = repo.get_by_sha256(sha)
+        if existing is None:
+            raise
+        return _duplicate(repo, existing)
+    log.info("shape %s queued (job %s, %s, %d bytes)", shape.id, job.id, fmt, len(data))
+    return ShapeRecord.of(shape, job_id=job.id)
+
+
+def _duplicate(repo: ShapeRepository, shape: Shape) -> JSONResponse:
+    job = repo.latest_job(shape.id)
+    record = ShapeRecord.of(shape, job_id=job.id if job else None, duplicate=True)
+    return JSONResponse(record.model_dump(mode="json"), status_code=200)
+
+
+@router.get("", response_model=ShapePage)
+def list_shapes(
+    session: SessionDep,
+    label: str | None = None,
+    status: str | None = None,
+    limit: Annotated[int, Query(ge=1, le=500)] = 50,
+    cursor: str | None = None,
+) -> ShapePage:
+    """Shapes in id order; pass ``next_cursor`` back as ``cursor`` for the next page."""
+    after_id = None
+    if cursor:
+        try:
+            after_id = int(cursor)
+        except ValueError:
+            raise InvalidInput(f"invalid cursor {cursor!r}") from None
+    rows = ShapeRepository(session).page(label=label, status=status, limit=limit + 1, after_id=after_id)
+    items = [ShapeRecord.of(shape) for shape in rows[:limit]]
+    next_cursor = str(rows[limit - 1].id) if len(rows) > limit else None
+    return ShapePage(items=items, next_cursor=next_cursor)
+
+
+@router.get("/{shape_id}", response_model=ShapeRecord, responses=_ERRORS)
+def get_shape(session: SessionDep, shape_id: int) -> ShapeRecord:
+    shape = _get_shape(session, shape_id)
+    job = ShapeRepository(session).latest_job(shape_id)
+    return ShapeRecord.of(shape, job_id=job.id if job else None)
+
+
+@router.delete(
+    "/{shape_id}",
+    status_code=204,
+    dependencies=[WriteAccess],
+    responses={**_ERRORS, 401: {"model": ErrorBody}},
+)
+def delete_shape(services: ServicesDep, session: SessionDep, shape_id: int) -> Response:
+    """Remove the shape's rows and blobs; it stops appearing in search results at once."""
+    shape = _get_shape(session, shape_id)
+    keys = ShapeRepository(session).delete(shape)
+    session.commit()
+    services.index.remove(shape_id)
+    for key in keys:
+        try:
+            services.blobs.delete(key)
+        except OSError:  # an orphan blob is harmless; `sparseshape doctor` (issue 7) reports it
+            log.warning("could not delete blob %s of shape %s", key, shape_id, exc_info=True)
+    return Response(status_code=204)
+
+
+@router.get("/{shape_id}/file", responses={200: {"content": {"application/octet-stream": {}}}, **_ERRORS})
+def get_shape_file(services: ServicesDep, session: SessionDep, shape_id: int) -> Response:
+    """The original upload, byte for byte."""
+    shape = _get_shape(session, shape_id)
+    try:
+        data = services.blobs.get(shape.file_key)
+    except FileNotFoundError:
+        raise NotFound(f"the file of shape {shape_id} is missing from the blob store") from None
+    quoted = shape.filename.replace('"', "")
+    return Response(
+        data,
+        media_type=_MEDIA_TYPES.get(shape.format, "application/octet-stream"),
+        headers={"Content-Disposition": f'attachment; filename="{quoted}"'},
+    )
+
+
+@router.get("/{shape_id}/mesh", response_model=MeshBody, responses={**_ERRORS, 413: {"model": ErrorBody}})
+def get_shape_mesh(services: ServicesDep, session: SessionDep, shape_id: int) -> MeshBody:
+    """The cleaned mesh (largest component) for the 3D viewer."""
+    shape = _get_shape(session, shape_id)
+    limit = services.settings.mesh_view_max_faces
+    if shape.n_faces is not None and shape.n_faces > limit:
+        raise PayloadTooLarge(f"shape {shape_id} has {shape.n_faces} faces; the viewer limit is {limit}")
+    if shape.mesh_key and services.blobs.exists(shape.mesh_key):
+        arrays = services.blobs.get_arrays(shape.mesh_key)
+        vertices, faces = arrays["vertices"], arrays["faces"]
+    else:  # not described yet: clean the original now
+        vertices, faces = services.pool.run(
+            compute.clean_mesh_arrays, services.blobs.get(shape.file_key), shape.format
+        )
+    if faces.shape[0] > limit:
+        raise PayloadTooLarge(f"shape {shape_id} has {faces.shape[0]} faces; the viewer limit is {limit}")
+    return MeshBody(
+        vertices=np.round(vertices.astype(np.float64), 6).tolist(), faces=faces.astype(np.int64).tolist()
+    )
+
+
+@router.get("/{shape_id}/thumbnail.png", responses={200: {"content": {"image/png": {}}}, **_ERRORS})
+def get_shape_thumbnail(services: ServicesDep, session: SessionDep, shape_id: int) -> Response:
+    shape = _get_shape(session, shape_id)
+    if not shape.thumbnail_key or not services.blobs.exists(shape.thumbnail_key):
+        raise NotFound(f"shape {shape_id} has no thumbnail yet")
+    return Response(
+        services.blobs.get(shape.thumbnail_key),
+        media_type="image/png",
+        headers={"Cache-Control": "public, max-age=86400, immutable"},
+    )

@@ -1,0 +1,107 @@
+"""``sparseshape serve | worker | migrate``: the service (API + workers), a worker pool, or migrations."""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import subprocess
+import sys
+from typing import Annotated
+
+import typer
+
+log = logging.getLogger("sparseshape.serve")
+_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("serve")(serve)
+    app.command("worker")(worker)
+    app.command("migrate")(migrate)
+
+
+def _settings():  # type: ignore[no-untyped-def]
+    from app.settings import get_settings
+
+    return get_settings()
+
+
+def migrate() -> None:
+    """Apply pending database migrations (SQLite default, or SPARSESHAPE_DATABASE_URL)."""
+    from app.store.migrate import upgrade
+
+    settings = _settings()
+    upgrade(settings)
+    typer.echo(f"migrations applied: {_redact(settings.resolved_database_url)}")
+
+
+def worker(
+    concurrency: Annotated[
+        int | None, typer.Option(help="worker processes (default SPARSESHAPE_WORKER_CONCURRENCY)")
+    ] = None,
+) -> None:
+    """Run worker processes that describe queued shapes (SIGTERM/Ctrl-C releases the current job)."""
+    from workers.threads import pin_environment
+
+    pin_environment()
+    from workers.loop import run
+
+    raise typer.Exit(run(concurrency))
+
+
+def serve(
+    host: Annotated[str, typer.Option(help="interface to bind")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(help="TCP port")] = 8000,
+    workers: Annotated[int, typer.Option("--workers", help="worker processes started with the API")] = 1,
+) -> None:
+    """Apply migrations, then run the API on HOST:PORT and WORKERS worker processes until Ctrl-C/SIGTERM."""
+    import uvicorn
+
+    from app.main import create_app
+    from app.store.migrate import upgrade
+
+    settings = _settings()
+    logging.basicConfig(level=settings.log_level, format="%(asctime)s %(levelname)s %(name)s %(message)s")
+    upgrade(settings)
+    typer.echo(
+        f"database ready: {_redact(settings.resolved_database_url)}; data in {settings.data_dir.resolve()}"
+    )
+
+    children: list[subprocess.Popen[bytes]] = []
+    if workers > 0:
+        from workers.threads import pin_environment
+
+        env = pin_environment(dict(os.environ))
+        children.append(
+            subprocess.Popen([sys.executable, "-m", "workers", "--concurrency", str(workers)], env=env)
+        )
+    # uvicorn handles SIGINT/SIGTERM, shuts down, then re-raises the signal to the handler it found: make that
+    # handler a no-op so this process lives on to stop the workers instead of dying with them orphaned.
+    received: list[int] = []
+    previous = {s: signal.signal(s, lambda signum, _frame: received.append(signum)) for s in _STOP_SIGNALS}
+    try:
+        uvicorn.run(create_app(settings), host=host, port=port, log_level=settings.log_level.lower())
+    finally:
+        _stop(children)
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+    typer.echo(f"stopped ({', '.join(signal.Signals(s).name for s in received) or 'server exited'})")
+
+
+def _stop(children: list[subprocess.Popen[bytes]], timeout_s: float = 30.0) -> None:
+    for child in children:
+        if child.poll() is None:
+            child.send_signal(signal.SIGTERM)
+    for child in children:
+        try:
+            child.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            child.kill()
+            child.wait()
+
+
+def _redact(url: str) -> str:
+    from sqlalchemy.engine import make_url
+
+    return make_url(url).render_as_string(hide_password=True)

@@ -1,0 +1,109 @@
+"""The one settings class of the service (env prefix ``SPARSESHAPE_``); the only place settings are read."""
+
+from __future__ import annotations
+
+import dataclasses
+from functools import lru_cache
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated
+
+from pydantic import Field, field_validator, model_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+if TYPE_CHECKING:  # the numeric core is imported lazily so `app.settings` stays cheap to import
+    from sparseshape import Params
+
+
+class Settings(BaseSettings):
+    """Configuration of the API, workers and CLI. Every field is ``SPARSESHAPE_<NAME>`` in the environment."""
+
+    model_config = SettingsConfigDict(env_prefix="SPARSESHAPE_", extra="ignore", frozen=True)
+
+    # storage
+    data_dir: Path = Path("./data")
+    database_url: str = ""  # empty: SQLite file ``<data_dir>/sparseshape.db``
+    sqlite_busy_timeout_ms: int = 15_000
+
+    # numeric core
+    preset: str = "paper"
+    ksvd_max_iter: int | None = None  # overrides the preset's K-SVD iteration cap (tests use ~50)
+
+    # uploads and queries
+    max_upload_bytes: int = 100 * 1024 * 1024
+    max_metadata_bytes: int = 16 * 1024
+    top_k_max: int = 100
+    mesh_view_max_faces: int = 300_000  # GET /v1/shapes/{id}/mesh refuses larger meshes
+    query_pool_size: int = 1  # processes computing query descriptors for the API (bounded)
+    query_timeout_s: float = 300.0
+
+    # search index
+    index_refresh_s: float = 0.5
+
+    # workers
+    worker_concurrency: int = 1
+    job_lease_s: float = 60.0
+    job_poll_s: float = 0.5
+    job_max_attempts: int = 3
+    job_backoff_s: float = 2.0  # retry n waits backoff * 2**(n-1)
+    job_runner: str = "workers.describe:run_describe_job"  # dotted path; tests swap in stubs
+
+    # access (issue 7): when non-empty, write endpoints require `Authorization: Bearer <key>`
+    api_keys: Annotated[list[str], NoDecode] = Field(default_factory=list)
+
+    log_level: str = "INFO"
+
+    @field_validator("api_keys", mode="before")
+    @classmethod
+    def _split_keys(cls, value: object) -> object:
+        if isinstance(value, str):
+            return [k.strip() for k in value.split(",") if k.strip()]
+        return value
+
+    @field_validator("database_url")
+    @classmethod
+    def _normalise_url(cls, value: str) -> str:
+        # Heroku/compose style URLs name no driver; we ship psycopg 3.
+        for prefix in ("postgres://", "postgresql://"):
+            if value.startswith(prefix):
+                return "postgresql+psycopg://" + value[len(prefix) :]
+        return value
+
+    @model_validator(mode="after")
+    def _check(self) -> Settings:
+        if self.query_pool_size < 1 or self.worker_concurrency < 1:
+            raise ValueError("query_pool_size and worker_concurrency must be >= 1")
+        return self
+
+    @property
+    def resolved_database_url(self) -> str:
+        """The URL actually used: the configured one, or the SQLite file in ``data_dir``."""
+        if self.database_url:
+            return self.database_url
+        return f"sqlite:///{(self.data_dir / 'sparseshape.db').resolve()}"
+
+    @property
+    def is_sqlite(self) -> bool:
+        return self.resolved_database_url.startswith("sqlite")
+
+    def params(self) -> Params:
+        """The numeric-core parameters: the preset, with the configured overrides."""
+        return _params(self.preset, self.ksvd_max_iter)
+
+
+@lru_cache(maxsize=8)
+def _params(preset: str, ksvd_max_iter: int | None) -> Params:
+    from sparseshape import PRESETS
+
+    try:
+        params = PRESETS[preset]
+    except KeyError:
+        raise ValueError(f"unknown preset {preset!r}; known: {sorted(PRESETS)}") from None
+    if ksvd_max_iter is not None:
+        params = dataclasses.replace(params, max_iter=ksvd_max_iter)
+    return params
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    """The process-wide settings read from the environment (tests build ``Settings(...)`` directly)."""
+    return Settings()

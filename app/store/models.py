@@ -1,0 +1,123 @@
+"""SQLAlchemy models: shapes, dictionaries, jobs. The schema itself is created only by migrations."""
+
+from __future__ import annotations
+
+import enum
+from datetime import UTC, datetime
+from typing import Any
+
+from sqlalchemy import (
+    JSON,
+    DateTime,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    LargeBinary,
+    MetaData,
+    String,
+    Text,
+    UniqueConstraint,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
+
+# Alembic-friendly constraint names (reviewable migrations, batch mode on SQLite).
+NAMING_CONVENTION = {
+    "ix": "ix_%(column_0_label)s",
+    "uq": "uq_%(table_name)s_%(column_0_name)s",
+    "ck": "ck_%(table_name)s_%(constraint_name)s",
+    "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+    "pk": "pk_%(table_name)s",
+}
+
+
+def utcnow() -> datetime:
+    """Naive UTC: stored identically by SQLite and PostgreSQL and compared as such in the claim SQL."""
+    return datetime.now(UTC).replace(tzinfo=None)
+
+
+class Base(DeclarativeBase):
+    metadata = MetaData(naming_convention=NAMING_CONVENTION)
+
+
+class ShapeStatus(enum.StrEnum):
+    # queued -> processing (job claimed) -> ready | failed ; processing -> queued (retry or released job)
+    QUEUED = "queued"
+    PROCESSING = "processing"
+    READY = "ready"
+    FAILED = "failed"
+
+
+class JobStatus(enum.StrEnum):
+    # queued -> running (claim, lease) -> done | failed ;
+    # running -> queued (retry with backoff, or released on SIGTERM) ;
+    # running with an expired lease -> running (claimed again by another worker)
+    QUEUED = "queued"
+    RUNNING = "running"
+    DONE = "done"
+    FAILED = "failed"
+
+
+class Shape(Base):
+    __tablename__ = "shapes"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    name: Mapped[str] = mapped_column(String(255))
+    label: Mapped[str | None] = mapped_column(String(255), index=True)
+    metadata_: Mapped[dict[str, Any]] = mapped_column("metadata", JSON, default=dict)
+    sha256: Mapped[str] = mapped_column(String(64), unique=True)
+    filename: Mapped[str] = mapped_column(String(255))
+    format: Mapped[str] = mapped_column(String(16))
+    size_bytes: Mapped[int] = mapped_column(Integer)
+    file_key: Mapped[str] = mapped_column(String(64))
+    status: Mapped[str] = mapped_column(String(16), index=True, default=ShapeStatus.QUEUED)
+    error: Mapped[str | None] = mapped_column(Text)
+    n_vertices: Mapped[int | None] = mapped_column(Integer)
+    n_faces: Mapped[int | None] = mapped_column(Integer)
+    n_descriptors: Mapped[int | None] = mapped_column(Integer)
+    area: Mapped[float | None] = mapped_column(Float)
+    boundary_vertices_excluded: Mapped[int | None] = mapped_column(Integer)
+    components_removed: Mapped[int | None] = mapped_column(Integer)
+    training_error: Mapped[float | None] = mapped_column(Float)
+    params_version: Mapped[str | None] = mapped_column(String(64), index=True)
+    timings: Mapped[dict[str, float] | None] = mapped_column(JSON)
+    descriptors_key: Mapped[str | None] = mapped_column(String(64))
+    mesh_key: Mapped[str | None] = mapped_column(String(64))
+    thumbnail_key: Mapped[str | None] = mapped_column(String(64))
+    created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+    updated_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow, onupdate=utcnow, index=True)
+
+    def blob_keys(self) -> list[str]:
+        return [k for k in (self.file_key, self.descriptors_key, self.mesh_key, self.thumbnail_key) if k]
+
+
+class Dictionary(Base):
+    __tablename__ = "dictionaries"
+    __table_args__ = (UniqueConstraint("shape_id", "params_version"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    shape_id: Mapped[int] = mapped_column(ForeignKey("shapes.id", ondelete="CASCADE"), index=True)
+    params_version: Mapped[str] = mapped_column(String(64), index=True)
+    data: Mapped[bytes] = mapped_column(LargeBinary)  # float32 (d, K), C order
+    n_times: Mapped[int] = mapped_column(Integer)
+    n_atoms: Mapped[int] = mapped_column(Integer)
+    training_error: Mapped[float | None] = mapped_column(Float)
+    created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+
+
+class Job(Base):
+    __tablename__ = "jobs"
+    __table_args__ = (Index("ix_jobs_status_run_after", "status", "run_after"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    kind: Mapped[str] = mapped_column(String(32), default="describe")
+    shape_id: Mapped[int | None] = mapped_column(ForeignKey("shapes.id", ondelete="CASCADE"), index=True)
+    status: Mapped[str] = mapped_column(String(16), default=JobStatus.QUEUED)
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    lease_owner: Mapped[str | None] = mapped_column(String(128))
+    lease_expires_at: Mapped[datetime | None] = mapped_column(DateTime)
+    run_after: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+    last_error: Mapped[str | None] = mapped_column(Text)
+    created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+    updated_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow, onupdate=utcnow)
+    finished_at: Mapped[datetime | None] = mapped_column(DateTime)

@@ -1,0 +1,111 @@
+"""Repositories over shapes and dictionaries. They flush, never commit: the caller's boundary commits."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from sqlalchemy import delete, func, select
+from sqlalchemy.orm import Session
+
+from app.store.models import Dictionary, Job, JobStatus, Shape, ShapeStatus, utcnow
+
+
+class ShapeRepository:
+    def __init__(self, session: Session) -> None:
+        self.session = session
+
+    def get(self, shape_id: int) -> Shape | None:
+        return self.session.get(Shape, shape_id)
+
+    def get_by_sha256(self, sha256: str) -> Shape | None:
+        return self.session.scalars(select(Shape).where(Shape.sha256 == sha256)).first()
+
+    def create_with_job(self, **fields: Any) -> tuple[Shape, Job]:
+        """Insert a queued shape and its describe job in the caller's transaction (both or neither)."""
+        shape = Shape(status=ShapeStatus.QUEUED, **fields)
+        self.session.add(shape)
+        self.session.flush()
+        job = Job(kind="describe", shape_id=shape.id, status=JobStatus.QUEUED, run_after=utcnow())
+        self.session.add(job)
+        self.session.flush()
+        return shape, job
+
+    def page(
+        self,
+        *,
+        label: str | None = None,
+        status: str | None = None,
+        limit: int = 50,
+        after_id: int | None = None,
+    ) -> Sequence[Shape]:
+        query = select(Shape).order_by(Shape.id).limit(limit)
+        if label is not None:
+            query = query.where(Shape.label == label)
+        if status is not None:
+            query = query.where(Shape.status == status)
+        if after_id is not None:
+            query = query.where(Shape.id > after_id)
+        return self.session.scalars(query).all()
+
+    def labels(self) -> list[tuple[str | None, int]]:
+        rows = self.session.execute(
+            select(Shape.label, func.count()).group_by(Shape.label).order_by(Shape.label)
+        ).all()
+        return [(label, int(count)) for label, count in rows]
+
+    def latest_job(self, shape_id: int) -> Job | None:
+        return self.session.scalars(
+            select(Job).where(Job.shape_id == shape_id).order_by(Job.id.desc()).limit(1)
+        ).first()
+
+    def delete(self, shape: Shape) -> list[str]:
+        """Delete the shape, its dictionaries and jobs; returns the blob keys to remove after the commit.
+
+        Blobs are content addressed, so a key another shape still names (say the same cleaned mesh uploaded as
+        OBJ and as OFF) is kept.
+        """
+        keys = set(shape.blob_keys())
+        self.session.execute(delete(Dictionary).where(Dictionary.shape_id == shape.id))
+        self.session.execute(delete(Job).where(Job.shape_id == shape.id))
+        self.session.delete(shape)
+        self.session.flush()
+        columns = (Shape.file_key, Shape.descriptors_key, Shape.mesh_key, Shape.thumbnail_key)
+        for column in columns:
+            keys -= set(self.session.scalars(select(column).where(column.in_(keys))).all())
+        return sorted(keys)
+
+    def dictionary(self, shape_id: int, params_version: str) -> np.ndarray | None:
+        row = self.session.scalars(
+            select(Dictionary).where(
+                Dictionary.shape_id == shape_id, Dictionary.params_version == params_version
+            )
+        ).first()
+        return None if row is None else dictionary_array(row)
+
+    def put_dictionary(
+        self, shape_id: int, params_version: str, dictionary: np.ndarray, training_error: float | None
+    ) -> None:
+        """Replace the shape's dictionary for this params version (idempotent on re-run)."""
+        array = np.ascontiguousarray(dictionary, dtype=np.float32)
+        self.session.execute(
+            delete(Dictionary).where(
+                Dictionary.shape_id == shape_id, Dictionary.params_version == params_version
+            )
+        )
+        self.session.add(
+            Dictionary(
+                shape_id=shape_id,
+                params_version=params_version,
+                data=array.tobytes(),
+                n_times=int(array.shape[0]),
+                n_atoms=int(array.shape[1]),
+                training_error=training_error,
+            )
+        )
+        self.session.flush()
+
+
+def dictionary_array(row: Dictionary) -> np.ndarray:
+    return np.frombuffer(row.data, dtype=np.float32).reshape(row.n_times, row.n_atoms)

@@ -1,0 +1,79 @@
+"""``sparseshape serve`` as a newcomer runs it: default SQLite in the data dir, migrations applied, API +
+worker processes, no thread-count variables set; a search works; Ctrl-C stops everything it started."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+
+from tests.conftest import ROOT, free_port, mesh_bytes
+
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
+
+
+def _processes_using(data_dir: Path) -> list[int]:
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            environ = (entry / "environ").read_bytes()
+        except OSError:
+            continue
+        if f"SPARSESHAPE_DATA_DIR={data_dir}".encode() in environ.split(b"\0"):
+            found.append(int(entry.name))
+    return found
+
+
+def test_serve_runs_api_and_workers_and_stops_cleanly(tmp_path):
+    data_dir = tmp_path / "data"
+    env = {
+        k: v for k, v in os.environ.items() if not k.startswith("SPARSESHAPE_") and k not in THREAD_VARIABLES
+    }
+    env.update(
+        SPARSESHAPE_DATA_DIR=str(data_dir), SPARSESHAPE_KSVD_MAX_ITER="50", SPARSESHAPE_LOG_LEVEL="WARNING"
+    )
+    port = free_port()
+    script = Path(sys.executable).parent / "sparseshape"
+    serve = subprocess.Popen([str(script), "serve", "--port", str(port), "--workers", "1"], env=env, cwd=ROOT)
+    client = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=120)
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                if client.get("/readyz").status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            assert serve.poll() is None and time.monotonic() < deadline, "serve did not become ready"
+            time.sleep(0.2)
+        assert (data_dir / "sparseshape.db").is_file()  # the SQLite default, migrated by serve
+
+        ids = []
+        for kind in ("sphere", "torus"):
+            response = client.post(
+                "/v1/shapes", files={"file": (f"{kind}.off", mesh_bytes(kind, 0))}, data={"label": kind}
+            )
+            assert response.status_code == 202, response.text
+            ids.append(response.json()["id"])
+        deadline = time.monotonic() + 60
+        while any(client.get(f"/v1/shapes/{i}").json()["status"] != "ready" for i in ids):
+            assert time.monotonic() < deadline, [client.get(f"/v1/shapes/{i}").json() for i in ids]
+            time.sleep(0.2)
+        time.sleep(0.6)  # one index refresh
+        body = client.post("/v1/search", files={"file": ("q.off", mesh_bytes("torus", 2))}).json()
+        assert body["matches"][0]["label"] == "torus", body
+    finally:
+        client.close()
+        serve.send_signal(signal.SIGINT)
+        try:
+            assert serve.wait(timeout=20) == 0
+        finally:
+            if serve.poll() is None:
+                serve.kill()
+    time.sleep(0.5)
+    assert _processes_using(data_dir) == []  # no orphaned worker or query process

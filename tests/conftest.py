@@ -1,0 +1,316 @@
+"""Shared fixtures: databases (SQLite file, fresh PostgreSQL database), settings, a live service, mesh bytes.
+
+Reuse guide (each fixture's docstring has the details):
+
+- ``backend``: parametrises a test over ``"sqlite"`` and ``"postgres"`` (the latter marked ``postgres`` and
+  skipped with a reason when no server answers on 127.0.0.1:5432).
+- ``make_database(backend) -> url``: a fresh, uniquely named database (``sparseshape_test_<hex>`` on
+  PostgreSQL, a new file on SQLite), dropped at the end of the session. Nothing is migrated yet.
+- ``make_settings(backend, **overrides) -> Settings``: settings on a fresh database and data directory,
+  migrated to head, with fast test defaults (K-SVD ``max_iter=50``, short lease and poll, one query process).
+- ``live_service(settings, workers=N) -> LiveService``: ``uvicorn`` in a subprocess on a free port plus N
+  ``python -m workers`` subprocesses, stopped at teardown. ``LiveService`` has an ``httpx.Client``
+  (``.client``), ``upload()``, ``wait_status()``, ``start_worker()``, ``kill_worker()``.
+- ``mesh_bytes(kind, variant=0, fmt="off") -> bytes`` and ``SHAPE_CLASSES``: small procedural meshes
+  (sphere / torus / capsule) whose top-1 retrieval separates by class with the real describe.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import uuid
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+import trimesh
+
+from app.settings import Settings
+
+ROOT = Path(__file__).resolve().parent.parent
+SUMNER_DIR = ROOT.parent / "shared" / "data" / "sumner_poses"
+PG_HOST_URL = os.environ.get("SPARSESHAPE_TEST_PG", "postgresql+psycopg://{user}@127.0.0.1:5432/{db}")
+
+# ---- procedural meshes ---------------------------------------------------------------------------
+
+SHAPE_CLASSES = ("sphere", "torus", "capsule")
+
+
+def procedural_mesh(kind: str, variant: int = 0) -> trimesh.Trimesh:
+    """A small closed mesh of class ``kind``; variants differ in resolution, proportions and seeded noise.
+
+    variant 0 and 1 are database-like; variant >= 2 are noisy queries. All under ~650 vertices.
+    """
+    rng = np.random.default_rng(1000 * SHAPE_CLASSES.index(kind) + variant)
+    if kind == "sphere":
+        mesh = trimesh.creation.icosphere(subdivisions=3 if variant == 1 else 2)
+    elif kind == "torus":
+        minor = 0.3 + 0.05 * (variant % 2)
+        mesh = trimesh.creation.torus(
+            1.0, minor, major_sections=32 + 4 * variant, minor_sections=12 + 2 * (variant % 2)
+        )
+    elif kind == "capsule":
+        count = 16 + 2 * variant
+        mesh = trimesh.creation.capsule(height=2.0 + 0.1 * variant, radius=0.5, count=[count, count])
+    else:
+        raise ValueError(f"unknown procedural kind {kind!r}; known: {SHAPE_CLASSES}")
+    noise = 0.0 if variant == 0 else 0.005
+    if noise:
+        mesh = mesh.copy()
+        mesh.vertices = mesh.vertices + rng.normal(0.0, noise, mesh.vertices.shape)
+    return mesh
+
+
+def mesh_bytes(kind: str, variant: int = 0, fmt: str = "off") -> bytes:
+    """``procedural_mesh(kind, variant)`` exported as ``fmt`` (off, obj, ply, stl)."""
+    exported = procedural_mesh(kind, variant).export(file_type=fmt)
+    return exported if isinstance(exported, bytes) else exported.encode()
+
+
+# ---- databases -----------------------------------------------------------------------------------
+
+
+def _pg_admin_url() -> str | None:
+    import sqlalchemy as sa
+
+    for user in ("postgres", "root"):
+        url = PG_HOST_URL.format(user=user, db="postgres")
+        try:
+            engine = sa.create_engine(url, isolation_level="AUTOCOMMIT", connect_args={"connect_timeout": 3})
+            with engine.connect() as connection:
+                connection.execute(sa.text("SELECT 1"))
+            engine.dispose()
+            return url
+        except Exception:
+            continue
+    return None
+
+
+@pytest.fixture(scope="session")
+def pg_admin_url() -> str:
+    """The maintenance-database URL (user ``postgres`` or ``root``); skips when PostgreSQL is not there."""
+    url = _pg_admin_url()
+    if url is None:
+        pytest.skip("PostgreSQL is not reachable on 127.0.0.1:5432 (trust auth, user postgres or root)")
+    return url
+
+
+@pytest.fixture(scope="session")
+def make_database(
+    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[Callable]:
+    """Factory: ``make_database(backend) -> url``, a fresh empty database (PostgreSQL: dropped at the end)."""
+    import sqlalchemy as sa
+
+    created: list[tuple[str, str]] = []
+
+    def make(backend: str) -> str:
+        if backend == "sqlite":
+            return f"sqlite:///{tmp_path_factory.mktemp('sqlite') / 'sparseshape.db'}"
+        admin = request.getfixturevalue("pg_admin_url")
+        name = f"sparseshape_test_{uuid.uuid4().hex[:12]}"
+        engine = sa.create_engine(admin, isolation_level="AUTOCOMMIT")
+        with engine.connect() as connection:
+            connection.execute(sa.text(f'CREATE DATABASE "{name}"'))
+        engine.dispose()
+        created.append((admin, name))
+        return admin.rsplit("/", 1)[0] + f"/{name}"
+
+    yield make
+    for admin, name in created:
+        engine = sa.create_engine(admin, isolation_level="AUTOCOMMIT")
+        with engine.connect() as connection:
+            connection.execute(sa.text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+        engine.dispose()
+
+
+@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
+def backend(request: pytest.FixtureRequest) -> str:
+    """``"sqlite"`` or ``"postgres"``: a test using this runs once on each."""
+    return request.param
+
+
+TEST_DEFAULTS: dict[str, Any] = {
+    "ksvd_max_iter": 50,
+    "job_lease_s": 10.0,
+    "job_poll_s": 0.1,
+    "job_backoff_s": 0.2,
+    "index_refresh_s": 0.2,
+    "query_pool_size": 1,
+    "log_level": "WARNING",
+}
+
+
+@pytest.fixture(scope="session")
+def make_settings(
+    make_database: Callable, tmp_path_factory: pytest.TempPathFactory
+) -> Callable[..., Settings]:
+    """Factory: ``make_settings(backend, migrate=True, **overrides)``: Settings, fresh database + data."""
+
+    def make(backend: str, migrate: bool = True, **overrides: Any) -> Settings:
+        from app.store.migrate import upgrade
+
+        values = {**TEST_DEFAULTS, **overrides}
+        settings = Settings(
+            database_url=make_database(backend), data_dir=tmp_path_factory.mktemp("data"), **values
+        )
+        if migrate:
+            upgrade(settings)
+        return settings
+
+    return make
+
+
+@pytest.fixture
+def settings(backend: str, make_settings: Callable[..., Settings]) -> Settings:
+    """Migrated settings on a fresh database of ``backend``."""
+    return make_settings(backend)
+
+
+def settings_env(settings: Settings) -> dict[str, str]:
+    """The environment that makes a subprocess read exactly ``settings`` (plus one BLAS thread)."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SPARSESHAPE_")}
+    for name, value in settings.model_dump().items():
+        if value is None:
+            continue
+        if isinstance(value, list):
+            value = ",".join(value)
+        env[f"SPARSESHAPE_{name.upper()}"] = str(value)
+    for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+        env[name] = "1"
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    return env
+
+
+# ---- live service --------------------------------------------------------------------------------
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+@dataclass
+class LiveService:
+    """A running API (uvicorn subprocess) and its worker subprocesses, sharing ``settings``."""
+
+    settings: Settings
+    base_url: str
+    api: subprocess.Popen[bytes]
+    workers: list[subprocess.Popen[bytes]] = field(default_factory=list)
+    client: httpx.Client = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.client = httpx.Client(base_url=self.base_url, timeout=120)
+
+    def start_worker(self, **overrides: Any) -> subprocess.Popen[bytes]:
+        """Start one ``python -m workers`` process (``overrides`` replace settings fields for it only)."""
+        settings = self.settings.model_copy(update=overrides) if overrides else self.settings
+        process = subprocess.Popen(
+            [sys.executable, "-m", "workers", "--concurrency", "1"], env=settings_env(settings), cwd=ROOT
+        )
+        self.workers.append(process)
+        return process
+
+    def kill_worker(self, process: subprocess.Popen[bytes]) -> None:
+        process.send_signal(signal.SIGKILL)
+        process.wait(timeout=10)
+
+    def upload(self, data: bytes, filename: str = "mesh.off", **form: str) -> httpx.Response:
+        return self.client.post("/v1/shapes", files={"file": (filename, data)}, data=form)
+
+    def search(
+        self, data: bytes, filename: str = "query.off", params: dict | None = None, **form: Any
+    ) -> httpx.Response:
+        return self.client.post("/v1/search", files={"file": (filename, data)}, data=form, params=params)
+
+    def wait_status(self, shape_ids: list[int], status: str = "ready", timeout: float = 60.0) -> list[dict]:
+        """Poll until every shape has ``status`` (fails fast if one ends ``failed`` unexpectedly)."""
+        deadline = time.monotonic() + timeout
+        while True:
+            records = [self.client.get(f"/v1/shapes/{i}").json() for i in shape_ids]
+            if all(r["status"] == status for r in records):
+                return records
+            failed = [r for r in records if r["status"] == "failed" and status != "failed"]
+            assert not failed, f"shapes failed: {[(r['id'], r['error']) for r in failed]}"
+            if time.monotonic() > deadline:
+                raise AssertionError(
+                    f"timed out waiting for {status}: {[(r['id'], r['status']) for r in records]}"
+                )
+            time.sleep(0.1)
+
+    def stop(self) -> None:
+        self.client.close()
+        for process in [*self.workers, self.api]:
+            if process.poll() is None:
+                process.send_signal(signal.SIGTERM)
+        for process in [*self.workers, self.api]:
+            try:
+                process.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+
+
+def start_service(settings: Settings, workers: int = 1, ready_timeout: float = 60.0) -> LiveService:
+    """Start uvicorn on a free port and ``workers`` worker processes; returns once ``/readyz`` answers 200."""
+    port = free_port()
+    api = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "uvicorn",
+            "--factory",
+            "app.main:create_app",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(port),
+            "--log-level",
+            "warning",
+        ],
+        env=settings_env(settings),
+        cwd=ROOT,
+    )
+    service = LiveService(settings, f"http://127.0.0.1:{port}", api)
+    for _ in range(workers):
+        service.start_worker()
+    deadline = time.monotonic() + ready_timeout
+    while True:
+        if api.poll() is not None:
+            service.stop()
+            raise RuntimeError(f"uvicorn exited with {api.returncode}")
+        try:
+            if service.client.get("/readyz", timeout=2).status_code == 200:
+                return service
+        except httpx.TransportError:
+            pass
+        if time.monotonic() > deadline:
+            service.stop()
+            raise RuntimeError("the API did not become ready")
+        time.sleep(0.1)
+
+
+@pytest.fixture
+def live_service() -> Iterator[Callable[..., LiveService]]:
+    """Factory: ``live_service(settings, workers=1) -> LiveService``; all of it is stopped at teardown."""
+    started: list[LiveService] = []
+
+    def start(settings: Settings, workers: int = 1) -> LiveService:
+        service = start_service(settings, workers)
+        started.append(service)
+        return service
+
+    yield start
+    for service in started:
+        service.stop()

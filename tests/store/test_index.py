@@ -1,0 +1,67 @@
+"""Search index: incremental refresh from the database, removal at once, label mask, top-k with id ties."""
+
+import numpy as np
+from sqlalchemy import update
+
+from app.store.db import make_engine, session_factory, transaction
+from app.store.index import ShapeIndex, top_k
+from app.store.models import Shape, utcnow
+from app.store.repositories import ShapeRepository
+
+
+def test_top_k_orders_by_distance_then_id():
+    distances = np.array([0.3, 0.1, 0.2, 0.1, 0.1])
+    ids = np.array([10, 40, 20, 30, 50])
+    assert ids[top_k(distances, ids, 2)].tolist() == [30, 40]
+    assert ids[top_k(distances, ids, 10)].tolist() == [30, 40, 50, 20, 10]
+    assert top_k(np.zeros(0), np.zeros(0, dtype=np.int64), 3).size == 0
+
+
+def _ready_shape(session, i, label, version="v1"):
+    shape, _ = ShapeRepository(session).create_with_job(
+        name=f"s{i}",
+        label=label,
+        sha256=f"{i:064x}",
+        filename="x.off",
+        format="off",
+        size_bytes=1,
+        file_key="0" * 64,
+        metadata_={},
+    )
+    session.execute(
+        update(Shape)
+        .where(Shape.id == shape.id)
+        .values(status="ready", params_version=version, updated_at=utcnow())
+    )
+    ShapeRepository(session).put_dictionary(shape.id, version, np.full((10, 12), i, dtype=np.float32), 0.0)
+    return shape.id
+
+
+def test_refresh_is_incremental_and_removal_immediate(settings):
+    engine = make_engine(settings)
+    writer = session_factory(engine, write=True)
+    index = ShapeIndex(engine, "v1", min_interval_s=0.0)
+    assert index.refresh().size == 0
+    with transaction(writer) as session:
+        a = _ready_shape(session, 1, "cat")
+        b = _ready_shape(session, 2, "dog")
+        _ready_shape(session, 3, "cat", version="other")  # other params: not indexed
+    snap = index.refresh()
+    assert snap.ids.tolist() == [a, b]
+    assert snap.dictionaries.shape == (2, 10, 12) and snap.dictionaries.dtype == np.float32
+    assert snap.dictionaries.flags.c_contiguous
+    assert snap.select(label="cat").ids.tolist() == [a]
+    assert snap.select(exclude_id=a).ids.tolist() == [b]
+
+    with transaction(writer) as session:
+        c = _ready_shape(session, 4, "cat")
+    assert index.refresh().ids.tolist() == [a, b, c]
+
+    index.remove(b)  # the API's DELETE: gone before any poll
+    assert index.snapshot().ids.tolist() == [a, c]
+    with transaction(writer) as session:
+        ShapeRepository(session).delete(session.get(Shape, b))
+        ShapeRepository(session).delete(session.get(Shape, a))  # deleted by someone else: found by the poll
+    assert index.refresh().ids.tolist() == [c]
+    np.testing.assert_array_equal(index.snapshot().dictionaries[0], np.full((10, 12), 4, dtype=np.float32))
+    engine.dispose()

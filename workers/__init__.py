@@ -1,0 +1,1 @@
+"""Worker processes: claim a job, run it, complete or fail it. Uses app.store, app.settings, sparseshape."""

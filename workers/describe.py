@@ -1,0 +1,115 @@
+"""The ``describe`` job: upload -> cleaned mesh -> descriptors + dictionary (+ thumbnail) -> ready."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+from sqlalchemy import update
+from sqlalchemy.orm import Session
+
+from app.store.jobs import ClaimedJob
+from app.store.models import Shape, ShapeStatus, utcnow
+from app.store.repositories import ShapeRepository
+from workers.loop import JobContext, LeaseLost
+
+log = logging.getLogger("sparseshape.worker")
+
+
+def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
+    """Describe the job's shape; store the results in one transaction (idempotent: a re-run replaces them)."""
+    from sparseshape import describe, load_mesh
+
+    with Session(ctx.engine) as session:
+        shape = session.get(Shape, job.shape_id) if job.shape_id is not None else None
+        if shape is None:
+            raise LeaseLost(f"shape {job.shape_id} was deleted")
+        file_key, file_format = shape.file_key, shape.format
+
+    mesh = load_mesh(ctx.blobs.get(file_key), file_format)
+    params = ctx.settings.params()
+    description = describe(mesh, params)
+    if description.dictionary is None:
+        raise RuntimeError("describe() returned no dictionary")
+    dictionary = description.dictionary
+
+    descriptors_key = ctx.blobs.put_arrays(
+        descriptors=np.asarray(description.descriptors, dtype=np.float32),
+        kept_vertices=np.asarray(description.kept_vertices, dtype=np.int64),
+    )
+    mesh_key = ctx.blobs.put_arrays(
+        vertices=np.asarray(mesh.vertices, dtype=np.float32), faces=np.asarray(mesh.faces, dtype=np.int32)
+    )
+    thumbnail = render_thumbnail_or_none(mesh.vertices, mesh.faces)
+    thumbnail_key = ctx.blobs.put(thumbnail) if thumbnail else None
+
+    def write(session: Session) -> None:
+        session.execute(
+            update(Shape)
+            .where(Shape.id == job.shape_id)
+            .values(
+                status=ShapeStatus.READY,
+                error=None,
+                n_vertices=int(description.n_vertices),
+                n_faces=int(description.n_faces),
+                n_descriptors=int(description.descriptors.shape[0]),
+                area=float(description.area),
+                boundary_vertices_excluded=int(description.boundary_vertices_excluded),
+                components_removed=int(description.components_removed),
+                training_error=_float_or_none(description.training_error),
+                params_version=description.params_version,
+                timings={k: round(float(v), 4) for k, v in description.timings.items()},
+                descriptors_key=descriptors_key,
+                mesh_key=mesh_key,
+                thumbnail_key=thumbnail_key,
+                updated_at=utcnow(),
+            )
+            .execution_options(synchronize_session=False)
+        )
+        ShapeRepository(session).put_dictionary(
+            job.shape_id,  # type: ignore[arg-type]
+            description.params_version,
+            dictionary,
+            _float_or_none(description.training_error),
+        )
+
+    try:
+        ctx.complete(job, write)
+    except LeaseLost:
+        _discard_if_deleted(ctx, job, [descriptors_key, mesh_key, thumbnail_key])
+        raise
+
+
+def _discard_if_deleted(ctx: JobContext, job: ClaimedJob, keys: list[str | None]) -> None:
+    # Blobs are content addressed: a worker that took the job over writes the same keys, so only a deleted
+    # shape's blobs may go.
+    with Session(ctx.engine) as session:
+        if job.shape_id is not None and session.get(Shape, job.shape_id) is not None:
+            return
+    for key in keys:
+        if key:
+            ctx.blobs.delete(key)
+
+
+def render_thumbnail_or_none(vertices: np.ndarray, faces: np.ndarray) -> bytes | None:
+    """``app.thumbnails.render_thumbnail`` if present and working; a thumbnail never fails a job."""
+    try:
+        from app.thumbnails import render_thumbnail
+    except ImportError:
+        return None
+    try:
+        return render_thumbnail(vertices, faces)
+    except Exception:
+        log.warning("thumbnail rendering failed; continuing without one", exc_info=True)
+        return None
+
+
+def _float_or_none(value: object) -> float | None:
+    if value is None:
+        return None
+    try:
+        return float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        # training_error may be a per-iteration array; keep the last value
+        array = np.asarray(value, dtype=float).ravel()
+        return float(array[-1]) if array.size else None

@@ -1,0 +1,241 @@
+"""The job loop: claim -> run (lease renewed by a heartbeat thread) -> finish | fail | retry; a supervisor."""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import multiprocessing
+import os
+import signal
+import socket
+import threading
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from sqlalchemy import Engine
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.settings import Settings, get_settings
+from app.store.blobs import BlobStore
+from app.store.db import make_engine, session_factory, transaction
+from app.store.jobs import ClaimedJob, claim_job, fail_exhausted, fail_job, finish_job, renew_lease, retry_job
+from sparseshape.errors import ShapeError
+
+log = logging.getLogger("sparseshape.worker")
+
+
+class WorkerShutdown(BaseException):
+    """Raised inside a running job by SIGTERM/SIGINT: the job is released back to the queue."""
+
+
+class LeaseLost(Exception):
+    """The job is no longer ours (lease taken over, or the shape deleted); its results are discarded."""
+
+
+@dataclass
+class JobContext:
+    """What a job runner gets: settings, storage, and ``complete`` to write results atomically."""
+
+    settings: Settings
+    engine: Engine
+    blobs: BlobStore
+    writer: sessionmaker[Session]
+    worker: Worker | None = field(default=None, repr=False)
+
+    def complete(self, job: ClaimedJob, write: Callable[[Session], None]) -> None:
+        """Mark ``job`` done and apply ``write`` in one transaction; ``LeaseLost`` if it is not ours."""
+        if self.worker is not None:
+            self.worker.interruptible = False  # from here on SIGTERM waits for the commit
+        with transaction(self.writer) as session:
+            if not finish_job(session, job):
+                raise LeaseLost(f"job {job.id} is no longer owned by {job.lease_owner}")
+            write(session)
+
+
+JobRunner = Callable[[JobContext, ClaimedJob], None]
+
+
+def load_runner(path: str) -> JobRunner:
+    module, _, name = path.partition(":")
+    return getattr(importlib.import_module(module), name)  # type: ignore[no-any-return]
+
+
+class Worker:
+    """One single-threaded worker; ``run_forever`` until SIGTERM/SIGINT (or ``max_jobs`` for tests)."""
+
+    def __init__(self, settings: Settings, runner: JobRunner | None = None) -> None:
+        self.settings = settings
+        self.engine = make_engine(settings, pool_size=2)
+        self.writer = session_factory(self.engine, write=True)
+        self.context = JobContext(settings, self.engine, BlobStore(settings.data_dir), self.writer, self)
+        self.runner = runner or load_runner(settings.job_runner)
+        self.owner = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+        self.stopping = False
+        self.interruptible = False
+
+    # signals ----------------------------------------------------------------------------------------------
+    def install_signal_handlers(self) -> None:
+        signal.signal(signal.SIGTERM, self._on_signal)
+        signal.signal(signal.SIGINT, self._on_signal)
+
+    def _on_signal(self, signum: int, _frame: Any) -> None:
+        log.info("worker %s: signal %s, stopping", self.owner, signum)
+        self.stopping = True
+        if self.interruptible:
+            self.interruptible = False
+            raise WorkerShutdown
+
+    # loop -------------------------------------------------------------------------------------------------
+    def run_forever(self, max_jobs: int | None = None) -> None:
+        done = 0
+        log.info("worker %s started", self.owner)
+        while not self.stopping and (max_jobs is None or done < max_jobs):
+            job = self._claim()
+            if job is None:
+                self._sweep()
+                time.sleep(self.settings.job_poll_s)
+                continue
+            self.run_job(job)
+            done += 1
+        log.info("worker %s stopped", self.owner)
+
+    def _claim(self) -> ClaimedJob | None:
+        with transaction(self.writer) as session:
+            return claim_job(session, self.owner, self.settings.job_lease_s, self.settings.job_max_attempts)
+
+    def _sweep(self) -> None:
+        with transaction(self.writer) as session:
+            failed = fail_exhausted(session, self.settings.job_max_attempts)
+        if failed:
+            log.warning("marked %d job(s) failed after their last lease expired", failed)
+
+    def run_job(self, job: ClaimedJob) -> None:
+        log.info("job %s (shape %s) attempt %s claimed by %s", job.id, job.shape_id, job.attempts, self.owner)
+        heartbeat = _Heartbeat(self.writer, job, self.settings.job_lease_s)
+        heartbeat.start()
+        started = time.perf_counter()
+        try:
+            self.interruptible = True
+            try:
+                if self.stopping:  # the signal came between the claim and here
+                    raise WorkerShutdown
+                self.runner(self.context, job)
+            finally:
+                self.interruptible = False
+        except WorkerShutdown:
+            self._settle(lambda s: retry_job(s, job, "released: worker shut down", 0.0, count_attempt=False))
+            log.info("job %s released on shutdown", job.id)
+        except LeaseLost as exc:
+            log.warning("job %s: %s; results discarded", job.id, exc)
+        except ShapeError as exc:
+            message = exc.message
+            self._settle(lambda s: fail_job(s, job, message))
+            log.info("job %s failed: %s", job.id, message)
+        except Exception as exc:  # an unexpected error is retried with backoff, up to the limit
+            reason = f"{type(exc).__name__}: {exc}"
+            log.exception("job %s attempt %s raised", job.id, job.attempts)
+            if job.attempts >= self.settings.job_max_attempts:
+                self._settle(lambda s: fail_job(s, job, f"gave up after {job.attempts} attempts: {reason}"))
+            else:
+                delay = self.settings.job_backoff_s * 2 ** (job.attempts - 1)
+                self._settle(lambda s: retry_job(s, job, reason, delay))
+        else:
+            log.info("job %s done in %.2f s", job.id, time.perf_counter() - started)
+        finally:
+            heartbeat.stop()
+
+    def _settle(self, action: Callable[[Session], bool]) -> None:
+        with transaction(self.writer) as session:
+            action(session)
+
+    def close(self) -> None:
+        self.engine.dispose()
+
+
+class _Heartbeat(threading.Thread):
+    """Renews the lease every lease/3 seconds while the job runs."""
+
+    def __init__(self, writer: sessionmaker[Session], job: ClaimedJob, lease_s: float) -> None:
+        super().__init__(name=f"lease-{job.id}", daemon=True)
+        self.writer, self.job, self.lease_s = writer, job, lease_s
+        self._stop_event = threading.Event()
+
+    def run(self) -> None:
+        while not self._stop_event.wait(self.lease_s / 3):
+            try:
+                with transaction(self.writer) as session:
+                    if not renew_lease(session, self.job, self.lease_s):
+                        return
+            except Exception:  # a missed beat is not fatal; the next one may succeed
+                log.warning("lease renewal for job %s failed", self.job.id, exc_info=True)
+
+    def stop(self) -> None:
+        self._stop_event.set()
+        self.join(timeout=5)
+
+
+# processes --------------------------------------------------------------------------------------------------
+def _configure_logging(settings: Settings) -> None:
+    logging.basicConfig(level=settings.log_level, format="%(asctime)s %(levelname)s %(name)s %(message)s")
+
+
+def worker_process() -> None:
+    """Entry point of one worker process (settings from the environment)."""
+    from workers.threads import pin_environment, pin_loaded_libraries
+
+    pin_environment()
+    settings = get_settings()
+    _configure_logging(settings)
+    import trimesh  # noqa: F401  (loaded once at start, not inside the first job)
+
+    pin_loaded_libraries()
+    worker = Worker(settings)
+    worker.install_signal_handlers()
+    try:
+        worker.run_forever()
+    finally:
+        worker.close()
+
+
+def run(concurrency: int | None = None) -> int:
+    """Run ``concurrency`` workers: in-process when 1, else supervised children (restarted on crash)."""
+    settings = get_settings()
+    count = concurrency or settings.worker_concurrency
+    if count <= 1:
+        worker_process()
+        return 0
+    _configure_logging(settings)
+    return _supervise(count)
+
+
+def _supervise(count: int) -> int:
+    context = multiprocessing.get_context("spawn")
+    stopping = False
+
+    def on_signal(_signum: int, _frame: Any) -> None:
+        nonlocal stopping
+        stopping = True
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    children = [context.Process(target=worker_process, name=f"worker-{i}") for i in range(count)]
+    for child in children:
+        child.start()
+    while not stopping:
+        time.sleep(0.5)
+        for i, child in enumerate(children):
+            if not child.is_alive() and not stopping:
+                log.warning("worker process %s exited with %s; restarting", child.pid, child.exitcode)
+                children[i] = context.Process(target=worker_process, name=f"worker-{i}")
+                children[i].start()
+    for child in children:
+        if child.is_alive() and child.pid is not None:
+            os.kill(child.pid, signal.SIGTERM)
+    for child in children:
+        child.join(timeout=30)
+        if child.is_alive():
+            child.kill()
+    return 0

@@ -1,0 +1,29 @@
+"""One compute thread per process: several processes with default BLAS/numba pools on few cores thrash."""
+
+from __future__ import annotations
+
+import os
+
+_VARIABLES = (
+    "OMP_NUM_THREADS",
+    "OPENBLAS_NUM_THREADS",
+    "MKL_NUM_THREADS",
+    "NUMBA_NUM_THREADS",
+    "VECLIB_MAXIMUM_THREADS",
+    "NUMEXPR_NUM_THREADS",
+)
+
+
+def pin_environment(env: dict[str, str] | None = None) -> dict[str, str]:
+    """Set the thread-count variables (before numpy/numba are imported); returns the mapping it changed."""
+    target = os.environ if env is None else env
+    for name in _VARIABLES:
+        target.setdefault(name, "1")
+    return target  # type: ignore[return-value]
+
+
+def pin_loaded_libraries() -> None:
+    """Limit the BLAS/OpenMP pools that are already loaded (threadpoolctl keeps the limit for the process)."""
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=1)
