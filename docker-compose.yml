@@ -3,7 +3,7 @@
 x-service: &service
   build: .
   image: sparseshape:latest
-  environment: &env
+  environment:
     SPARSESHAPE_DATABASE_URL: postgresql+psycopg://sparseshape:sparseshape@postgres:5432/sparseshape
     SPARSESHAPE_DATA_DIR: /data
     SPARSESHAPE_API_KEYS: ${SPARSESHAPE_API_KEYS:-change-me}

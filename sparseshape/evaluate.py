@@ -40,6 +40,19 @@ from sparseshape.pipeline import Params, describe, describe_query
 
 # Bump when the cached content of a stage changes meaning (cuts, baseline features, file layout).
 CACHE_REVISION = 1
+# Core modules whose source is hashed into the cache key: editing any of them (a solver fix, say) invalidates
+# cached descriptors and dictionaries even when Params.version, which only tracks parameters, is unchanged.
+CODE_MODULES = (
+    "mesh",
+    "spectrum",
+    "descriptors",
+    "capping",
+    "pipeline",
+    "sparse",
+    "incomplete",
+    "baselines",
+    "evaluate",
+)
 METHODS = ("ours", "hks_bof", "shape_dna")
 METHOD_NAMES = {"ours": "Ours", "hks_bof": "HKS-BoF", "shape_dna": "Shape-DNA"}
 MODES = ("with_original", "leave_one_out")
@@ -188,6 +201,9 @@ def run_evaluation(
     ]
     timings: dict[str, float] = {}
     failures: list[dict[str, str]] = []
+    code = code_digest()
+    if cache is not None:
+        cache = cache / code
 
     with _executor(workers) as pool:
         # 1. database
@@ -794,11 +810,22 @@ def _save(file: Path | None, values: dict[str, Any]) -> None:
     os.replace(temporary, file)
 
 
+def code_digest() -> str:
+    """Short sha256 of the source of the core modules that produce cached results (``CODE_MODULES``)."""
+    package = Path(__file__).resolve().parent
+    digest = hashlib.sha256()
+    for name in CODE_MODULES:
+        file = package / f"{name}.py"
+        if file.is_file():
+            digest.update(name.encode() + b"\0" + file.read_bytes())
+    return f"code-{digest.hexdigest()[:12]}"
+
+
 def software_versions() -> dict[str, str]:
     """Versions of Python and of the numeric stack, for the report."""
     import importlib.metadata as metadata
 
-    versions = {"python": platform.python_version(), "platform": platform.platform()}
+    versions = {"python": platform.python_version(), "platform": platform.platform(), "core": code_digest()}
     for package in ("sparseshape", "numpy", "scipy", "trimesh", "numba", "robust-laplacian"):
         try:
             versions[package] = metadata.version(package)

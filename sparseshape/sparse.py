@@ -150,23 +150,43 @@ def _workspace(K, T):  # pragma: no cover - compiled
 
 @njit(cache=True)
 def _correlations(D, F, c):  # pragma: no cover - compiled
-    """c[k, b] = <d_k, f_b>, summed in the order t = 0, 1, ..., d - 1."""
+    """c[k, b] = <d_k, f_b>, summed in the order t = 0, 1, ..., d - 1.
+
+    Two atoms and four coordinates per pass over the lanes: fewer loads and stores per multiply-add.
+    """
     d, K = D.shape
     d4 = d - d % 4
-    for k in range(K):
+    K2 = K - K % 2
+    for k in range(0, K2, 2):
+        c0 = c[k]
+        c1 = c[k + 1]
+        for b in range(BLOCK):
+            c0[b] = 0.0
+        for b in range(BLOCK):
+            c1[b] = 0.0
+        for t in range(0, d4, 4):
+            a0, a1, a2, a3 = D[t, k], D[t + 1, k], D[t + 2, k], D[t + 3, k]
+            e0, e1, e2, e3 = D[t, k + 1], D[t + 1, k + 1], D[t + 2, k + 1], D[t + 3, k + 1]
+            f0, f1, f2, f3 = F[t], F[t + 1], F[t + 2], F[t + 3]
+            for b in range(BLOCK):
+                x0, x1, x2, x3 = f0[b], f1[b], f2[b], f3[b]
+                c0[b] = c0[b] + a0 * x0 + a1 * x1 + a2 * x2 + a3 * x3
+                c1[b] = c1[b] + e0 * x0 + e1 * x1 + e2 * x2 + e3 * x3
+        for t in range(d4, d):
+            a, e = D[t, k], D[t, k + 1]
+            ft = F[t]
+            for b in range(BLOCK):
+                c0[b] += a * ft[b]
+                c1[b] += e * ft[b]
+    for k in range(K2, K):
         ck = c[k]
         for b in range(BLOCK):
             ck[b] = 0.0
-        for t in range(0, d4, 4):
-            a0, a1, a2, a3 = D[t, k], D[t + 1, k], D[t + 2, k], D[t + 3, k]
-            f0, f1, f2, f3 = F[t], F[t + 1], F[t + 2], F[t + 3]
-            for b in range(BLOCK):
-                ck[b] = ck[b] + a0 * f0[b] + a1 * f1[b] + a2 * f2[b] + a3 * f3[b]
-        for t in range(d4, d):
-            dtk = D[t, k]
+        for t in range(d):
+            a = D[t, k]
             ft = F[t]
             for b in range(BLOCK):
-                ck[b] += dtk * ft[b]
+                ck[b] += a * ft[b]
 
 
 @njit(cache=True)

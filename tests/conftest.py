@@ -314,3 +314,37 @@ def live_service() -> Iterator[Callable[..., LiveService]]:
     yield start
     for service in started:
         service.stop()
+
+
+@pytest.fixture(scope="session")
+def _migrated_engines() -> Iterator[dict[str, Any]]:
+
+    engines: dict[str, Any] = {}
+    yield engines
+    for engine in engines.values():
+        engine.dispose()
+
+
+@pytest.fixture
+def db_session(backend: str, make_settings: Callable[..., Settings], _migrated_engines: dict[str, Any]):
+    """A Session on a migrated database of ``backend`` (one per session), rolled back after the test.
+
+    The test may commit: commits become SAVEPOINT releases inside an outer transaction that is rolled back
+    (SQLAlchemy's "join into an external transaction" recipe; on SQLite it relies on the explicit-BEGIN
+    recipe in ``app.store.db``). For repository tests; tests needing several connections use ``settings``.
+    """
+    from sqlalchemy.orm import Session
+
+    from app.store.db import make_engine
+
+    if backend not in _migrated_engines:
+        _migrated_engines[backend] = make_engine(make_settings(backend))
+    connection = _migrated_engines[backend].connect()
+    outer = connection.begin()
+    session = Session(bind=connection, join_transaction_mode="create_savepoint", expire_on_commit=False)
+    try:
+        yield session
+    finally:
+        session.close()
+        outer.rollback()
+        connection.close()

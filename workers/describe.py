@@ -104,12 +104,5 @@ def render_thumbnail_or_none(vertices: np.ndarray, faces: np.ndarray) -> bytes |
         return None
 
 
-def _float_or_none(value: object) -> float | None:
-    if value is None:
-        return None
-    try:
-        return float(value)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        # training_error may be a per-iteration array; keep the last value
-        array = np.asarray(value, dtype=float).ravel()
-        return float(array[-1]) if array.size else None
+def _float_or_none(value: float | None) -> float | None:
+    return None if value is None else float(value)

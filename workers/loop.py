@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from sqlalchemy import Engine
+from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.settings import Settings, get_settings
@@ -91,11 +92,21 @@ class Worker:
     # loop -------------------------------------------------------------------------------------------------
     def run_forever(self, max_jobs: int | None = None) -> None:
         done = 0
+        failures = 0
         log.info("worker %s started", self.owner)
         while not self.stopping and (max_jobs is None or done < max_jobs):
-            job = self._claim()
+            try:
+                job = self._claim()
+                if job is None:
+                    self._sweep()
+            except DBAPIError:  # database restarting or unreachable: back off and reconnect, never exit
+                failures += 1
+                delay = min(30.0, self.settings.job_poll_s * 2**failures)
+                log.warning("database unavailable (try %d); retry in %.1f s", failures, delay, exc_info=True)
+                time.sleep(delay)
+                continue
+            failures = 0
             if job is None:
-                self._sweep()
                 time.sleep(self.settings.job_poll_s)
                 continue
             self.run_job(job)
@@ -148,8 +159,11 @@ class Worker:
             heartbeat.stop()
 
     def _settle(self, action: Callable[[Session], bool]) -> None:
-        with transaction(self.writer) as session:
-            action(session)
+        try:
+            with transaction(self.writer) as session:
+                action(session)
+        except DBAPIError:  # the lease then runs out and the job is claimed again: nothing is lost
+            log.warning("could not record the job's outcome; retried after its lease", exc_info=True)
 
     def close(self) -> None:
         self.engine.dispose()

@@ -105,6 +105,7 @@ def list_shapes(
     session: SessionDep,
     label: str | None = None,
     status: str | None = None,
+    sha256: Annotated[str | None, Query(description="content hash of the original file")] = None,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
     cursor: str | None = None,
 ) -> ShapePage:
@@ -115,7 +116,9 @@ def list_shapes(
             after_id = int(cursor)
         except ValueError:
             raise InvalidInput(f"invalid cursor {cursor!r}") from None
-    rows = ShapeRepository(session).page(label=label, status=status, limit=limit + 1, after_id=after_id)
+    rows = ShapeRepository(session).page(
+        label=label, status=status, sha256=sha256, limit=limit + 1, after_id=after_id
+    )
     items = [ShapeRecord.of(shape) for shape in rows[:limit]]
     next_cursor = str(rows[limit - 1].id) if len(rows) > limit else None
     return ShapePage(items=items, next_cursor=next_cursor)

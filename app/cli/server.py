@@ -53,7 +53,10 @@ def worker(
 def serve(
     host: Annotated[str, typer.Option(help="interface to bind")] = "127.0.0.1",
     port: Annotated[int, typer.Option(help="TCP port")] = 8000,
-    workers: Annotated[int, typer.Option("--workers", help="worker processes started with the API")] = 1,
+    workers: Annotated[
+        int | None,
+        typer.Option("--workers", help="worker processes (default: SPARSESHAPE_WORKER_CONCURRENCY)"),
+    ] = None,
 ) -> None:
     """Apply migrations, then run the API on HOST:PORT and WORKERS worker processes until Ctrl-C/SIGTERM."""
     import uvicorn
@@ -63,6 +66,7 @@ def serve(
 
     settings = _settings()
     logging.basicConfig(level=settings.log_level, format="%(asctime)s %(levelname)s %(name)s %(message)s")
+    workers = settings.worker_concurrency if workers is None else workers
     upgrade(settings)
     typer.echo(
         f"database ready: {_redact(settings.resolved_database_url)}; data in {settings.data_dir.resolve()}"

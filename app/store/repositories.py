@@ -6,7 +6,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-from sqlalchemy import delete, func, select
+from sqlalchemy import case, delete, func, select
 from sqlalchemy.orm import Session
 
 from app.store.models import Dictionary, Job, JobStatus, Shape, ShapeStatus, utcnow
@@ -37,10 +37,13 @@ class ShapeRepository:
         *,
         label: str | None = None,
         status: str | None = None,
+        sha256: str | None = None,
         limit: int = 50,
         after_id: int | None = None,
     ) -> Sequence[Shape]:
         query = select(Shape).order_by(Shape.id).limit(limit)
+        if sha256 is not None:
+            query = query.where(Shape.sha256 == sha256.lower())
         if label is not None:
             query = query.where(Shape.label == label)
         if status is not None:
@@ -49,11 +52,13 @@ class ShapeRepository:
             query = query.where(Shape.id > after_id)
         return self.session.scalars(query).all()
 
-    def labels(self) -> list[tuple[str | None, int]]:
+    def labels(self) -> list[tuple[str | None, int, int]]:
+        """``(label, shapes, ready shapes)`` for every label, ``None`` (unlabelled) included."""
+        ready = func.sum(case((Shape.status == ShapeStatus.READY, 1), else_=0))
         rows = self.session.execute(
-            select(Shape.label, func.count()).group_by(Shape.label).order_by(Shape.label)
+            select(Shape.label, func.count(), ready).group_by(Shape.label).order_by(Shape.label)
         ).all()
-        return [(label, int(count)) for label, count in rows]
+        return [(label, int(count), int(n_ready or 0)) for label, count, n_ready in rows]
 
     def latest_job(self, shape_id: int) -> Job | None:
         return self.session.scalars(

@@ -113,6 +113,9 @@ def test_records_mesh_file_labels_thumbnail_and_jobs(service, database):
     second = service.client.get("/v1/shapes", params={"limit": 2, "cursor": first["next_cursor"]}).json()
     assert first["next_cursor"] and first["items"][-1]["id"] < second["items"][0]["id"]
     assert service.client.get("/v1/shapes", params={"status": "ready"}).json()["items"]
+    by_hash = service.client.get("/v1/shapes", params={"sha256": record["sha256"]}).json()["items"]
+    assert [item["id"] for item in by_hash] == [shape_id]
+    assert service.client.get("/v1/shapes", params={"sha256": "0" * 64}).json()["items"] == []
 
 
 def test_duplicate_upload_returns_existing(service, database):
@@ -120,6 +123,16 @@ def test_duplicate_upload_returns_existing(service, database):
     assert response.status_code == 200
     body = response.json()
     assert body["duplicate"] is True and body["id"] == database[("sphere", 0)] and body["label"] == "sphere"
+
+
+def test_concurrent_identical_uploads_store_one_shape(service):
+    from concurrent.futures import ThreadPoolExecutor
+
+    data = mesh_bytes("capsule", 9)
+    with ThreadPoolExecutor(4) as pool:
+        responses = list(pool.map(lambda i: service.upload(data, f"same{i}.off"), range(4)))
+    assert sorted(r.status_code for r in responses) == [200, 200, 200, 202]
+    assert len({r.json()["id"] for r in responses}) == 1
 
 
 def test_delete_removes_at_once(service, database):
