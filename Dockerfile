@@ -3,12 +3,11 @@
 
 FROM node:20-slim AS web
 WORKDIR /src/app/web
-COPY app/web/package.json app/web/package-lock.json* ./
-RUN npm install --no-audit --no-fund --silent \
+COPY app/web/package.json app/web/package-lock.json ./
+RUN npm ci --no-audit --no-fund --silent \
  && mkdir -p /vendor \
- && cp node_modules/three/build/three.module.min.js /vendor/ \
- && (cp node_modules/three/build/three.core.min.js /vendor/ 2>/dev/null || true) \
- && cp node_modules/three/examples/jsm/controls/OrbitControls.js /vendor/
+ && cp node_modules/three/build/three.module.js node_modules/three/build/three.core.js \
+       node_modules/three/examples/jsm/controls/OrbitControls.js /vendor/
 
 FROM python:3.11-slim
 ENV PYTHONDONTWRITEBYTECODE=1 \

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from sparseshape import InvalidMeshError, Params, PRESETS, describe, describe_query, distance, load_mesh
+from sparseshape import PRESETS, InvalidMeshError, Params, describe, describe_query, distance, load_mesh
 from sparseshape.mesh import clean_mesh
 
 DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
