@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import logging
+import re
 import threading
+import time
+import uuid
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -12,13 +15,16 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
+from sqlalchemy.exc import DBAPIError
+from starlette.datastructures import MutableHeaders
 from starlette.exceptions import HTTPException as StarletteHTTPException
-from starlette.types import ASGIApp, Receive, Scope, Send
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.api import health, jobs, labels, metrics, search, shapes
 from app.api.compute import QueryPool
 from app.api.deps import Services
 from app.errors import AppError, error_body
+from app.logs import configure_logging, request_id
 from app.settings import Settings
 from app.store.blobs import BlobStore
 from app.store.db import make_engine, session_factory
@@ -32,6 +38,7 @@ _MULTIPART_SLACK = 64 * 1024  # form fields and boundaries around the file
 def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the service. ``settings`` defaults to the environment (``SPARSESHAPE_*``)."""
     settings = settings or Settings()
+    configure_logging(settings.log_level, settings.log_format)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -65,7 +72,40 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for module in (shapes, search, jobs, labels, health, metrics):
         app.include_router(module.router)
     _mount_web(app)
+    _document_errors(app)
     return app
+
+
+def _document_errors(app: FastAPI) -> None:
+    """Make the OpenAPI schema say what the handlers send: every 422 is an ``ErrorBody``, not FastAPI's
+    ``HTTPValidationError`` (our validation handler rewrites those), and the body-size 413 applies to every
+    operation that takes a body."""
+    from fastapi.openapi.utils import get_openapi
+
+    def openapi() -> dict:  # type: ignore[type-arg]
+        if app.openapi_schema:
+            return app.openapi_schema
+        schema = get_openapi(
+            title=app.title, version=app.version, description=app.description, routes=app.routes
+        )
+        error_ref = {"$ref": "#/components/schemas/ErrorBody"}
+        error = {"description": "error", "content": {"application/json": {"schema": error_ref}}}
+        for path in schema.get("paths", {}).values():
+            for operation in path.values():
+                responses = operation.setdefault("responses", {})
+                if "422" in responses:
+                    responses["422"] = {**error, "description": responses["422"].get("description", "error")}
+                if "requestBody" in operation:
+                    responses.setdefault(
+                        "413", {**error, "description": "the request body is over the limit"}
+                    )
+        components = schema.setdefault("components", {}).setdefault("schemas", {})
+        for name in ("HTTPValidationError", "ValidationError"):
+            components.pop(name, None)
+        app.openapi_schema = schema
+        return schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
 
 
 def _build_services(settings: Settings) -> Services:
@@ -124,10 +164,28 @@ def _install_error_handlers(app: FastAPI) -> None:
             headers=getattr(exc, "headers", None),
         )
 
+    @app.exception_handler(DBAPIError)
+    async def _database_error(_request: Request, exc: DBAPIError) -> JSONResponse:
+        # a restarted or unreachable database is a temporary condition, not a bug: 503, the client retries
+        if exc.connection_invalidated or _is_operational(exc):
+            log.warning("database unavailable", exc_info=exc)
+            return JSONResponse(
+                error_body("DatabaseUnavailable", "the database is unavailable; try again shortly"),
+                status_code=503,
+            )
+        log.error("database error", exc_info=exc)
+        return JSONResponse(error_body("InternalError", "an unexpected error occurred"), status_code=500)
+
     @app.exception_handler(Exception)
     async def _unexpected(_request: Request, exc: Exception) -> JSONResponse:
         log.error("unhandled error", exc_info=exc)
         return JSONResponse(error_body("InternalError", "an unexpected error occurred"), status_code=500)
+
+
+def _is_operational(exc: DBAPIError) -> bool:
+    from sqlalchemy.exc import InterfaceError, OperationalError
+
+    return isinstance(exc, (OperationalError, InterfaceError))
 
 
 def _mount_web(app: FastAPI) -> None:
@@ -152,7 +210,49 @@ class _Service(FastAPI):
 
     def build_middleware_stack(self) -> ASGIApp:
         assert self.max_body_size is not None
-        return _BodySizeLimit(super().build_middleware_stack(), self.max_body_size)
+        return _RequestId(_BodySizeLimit(super().build_middleware_stack(), self.max_body_size))
+
+
+_REQUEST_ID = re.compile(r"^[A-Za-z0-9._-]{1,64}$")
+access_log = logging.getLogger("sparseshape.access")
+
+
+class _RequestId:
+    """Outermost: take the client's ``X-Request-ID`` (if sane) or make one, put it in every log line of the
+    request (a context variable) and echo it on the response; one access-log line per request."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        given = next((v for k, v in scope.get("headers", ()) if k == b"x-request-id"), b"").decode("latin-1")
+        rid = given if _REQUEST_ID.match(given) else uuid.uuid4().hex
+        token = request_id.set(rid)
+        started = time.perf_counter()
+        status = 500
+
+        async def send_with_id(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+                MutableHeaders(scope=message)["X-Request-ID"] = rid
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_with_id)
+        finally:
+            if scope.get("path") not in ("/healthz", "/metrics"):
+                access_log.info(
+                    "%s %s %s",
+                    scope["method"],
+                    scope.get("path"),
+                    status,
+                    extra={"status": status, "duration_ms": round((time.perf_counter() - started) * 1000, 2)},
+                )
+            request_id.reset(token)
 
 
 class _BodySizeLimit:

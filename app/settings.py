@@ -31,6 +31,9 @@ class Settings(BaseSettings):
     # uploads and queries
     max_upload_bytes: int = 100 * 1024 * 1024
     max_metadata_bytes: int = 16 * 1024
+    max_metadata_depth: int = 8  # nesting levels of the metadata JSON object
+    max_vertices: int = 500_000  # checked against the file's header before parsing, and again after
+    max_faces: int = 1_000_000
     top_k_max: int = 100
     mesh_view_max_faces: int = 300_000  # GET /v1/shapes/{id}/mesh refuses larger meshes
     query_pool_size: int = 1  # processes computing query descriptors for the API (bounded)
@@ -48,9 +51,12 @@ class Settings(BaseSettings):
     job_runner: str = "workers.describe:run_describe_job"  # dotted path; tests swap in stubs
 
     # access (issue 7): when non-empty, write endpoints require `Authorization: Bearer <key>`
+    # Keys created with `sparseshape keys create` (hashed in the api_keys table) turn the check on as well.
     api_keys: Annotated[list[str], NoDecode] = Field(default_factory=list)
+    auth_search: bool = False  # also require a key for POST /v1/search and /similar when keys are on
 
     log_level: str = "INFO"
+    log_format: str = "json"  # json (one object per line, request_id/job_id) | text
 
     @field_validator("api_keys", mode="before")
     @classmethod
@@ -72,6 +78,8 @@ class Settings(BaseSettings):
     def _check(self) -> Settings:
         if self.query_pool_size < 1 or self.worker_concurrency < 1:
             raise ValueError("query_pool_size and worker_concurrency must be >= 1")
+        if self.log_format not in ("json", "text"):
+            raise ValueError(f"log_format must be 'json' or 'text', got {self.log_format!r}")
         return self
 
     @property

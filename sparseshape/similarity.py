@@ -6,8 +6,8 @@ import numpy as np
 
 from sparseshape.sparse import (
     _as_real_2d,
-    _n_tasks,
-    _prepare_dictionaries,
+    _grams,
+    _parallelism,
     _prepare_signals,
     _score_kernel,
     _validate_sparsity,
@@ -35,7 +35,7 @@ def _validate_dictionaries(dictionaries: object) -> np.ndarray:
         raise ValueError(f"`dictionaries` should be float32 or float64, dtype is {Ds.dtype}")
     if Ds.size and not np.isfinite(Ds).all():
         raise ValueError("`dictionaries` contains NaN or infinite values")
-    return np.ascontiguousarray(Ds)
+    return Ds
 
 
 def reconstruction_errors(
@@ -61,7 +61,7 @@ def reconstruction_errors(
 
     Notes
     -----
-    E(f, D) of Zeng et al., "Full and partial shape similarity through sparse descriptor reconstruction",
+    E(f, D) of "Full and partial shape similarity through sparse descriptor reconstruction",
     eq. (8); computed by :func:`sparseshape.sparse.omp_errors` (Batch-OMP, Rubinstein et al. 2008).
     """
     return omp_errors(dictionary, descriptors, sparsity, exact=exact)
@@ -121,7 +121,9 @@ def score_many(dictionaries: np.ndarray, descriptors: np.ndarray, sparsity: int 
     -----
     One compiled pass, parallel over (dictionary, block of 128 descriptors) pairs. Each dictionary's Gram
     matrix is computed once; each descriptor is coded by greedy Batch-OMP (Rubinstein, Zibulevsky, Elad 2008)
-    on the Gram matrix and its correlations, never forming an (S, K, n) array. Memory is O(S K^2 + n d).
+    on the Gram matrix and its correlations, never forming an (S, K, n) array: memory is a float64 copy of
+    the dictionaries, their Gram matrices and the descriptors, O(S K (d + K) + n d). Calls with
+    ``S * n < sparse.SERIAL_BELOW`` run on the calling thread (see there why).
     """
     Ds = _validate_dictionaries(dictionaries)
     X = _validate_descriptors(descriptors, Ds.shape[1])
@@ -129,6 +131,7 @@ def score_many(dictionaries: np.ndarray, descriptors: np.ndarray, sparsity: int 
     if Ds.shape[0] == 0:
         return np.zeros(0)
     FT, norms2 = _prepare_signals(X)
-    D64, G = _prepare_dictionaries(Ds, _n_tasks())
-    partial = _score_kernel(D64, G, FT, norms2, X.shape[0], T, _n_tasks())
+    D64 = np.ascontiguousarray(Ds, dtype=np.float64)  # (S, d, K): the size of the stored dictionaries
+    with _parallelism(Ds.shape[0] * X.shape[0]) as n_tasks:
+        partial = _score_kernel(D64, _grams(D64, n_tasks), FT, norms2, X.shape[0], T, np.empty(0), n_tasks)
     return partial.sum(axis=1) / X.shape[0]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numba
@@ -23,6 +25,12 @@ DUPLICATE_COHERENCE = 0.99
 # K-SVD stops when the relative improvement of the mean training error is below ``tol`` for this many
 # consecutive iterations (iterations that replaced an atom reset the count).
 PATIENCE = 3
+
+# Kernel calls coding fewer signals (or signal-dictionary pairs) than this run on the calling thread alone:
+# waking the other threads costs ~0.1 ms on an idle machine, but a whole scheduler slice (5-20 ms measured)
+# when another process holds a core, the normal case on a small machine shared by the service's processes.
+# Above it (about 50 ms of work) the threads pay off either way.
+SERIAL_BELOW = 2_000_000
 
 # Signals coded per block: the kernels work on (K, BLOCK) panels so that the loops over signals vectorise.
 BLOCK = 128
@@ -91,9 +99,22 @@ def _validate_sparsity(sparsity: object, n_atoms: int) -> int:
     return int(sparsity)
 
 
-def _n_tasks() -> int:
-    """Work items per parallel kernel call: a few per thread, for balance (results never depend on it)."""
-    return 4 * numba.get_num_threads()
+@contextmanager
+def _parallelism(codings: int) -> Iterator[int]:
+    """Threads for one kernel call (numba's thread-local setting, restored after); yields the task count.
+
+    Results never depend on it. Calls that code fewer than ``SERIAL_BELOW`` signals (or signal-dictionary
+    pairs) run on the calling thread; larger ones use the configured threads with tasks handed out one at a
+    time, so that a thread delayed by another process holds back one task, not half of the work.
+    """
+    previous = numba.get_num_threads()
+    threads = previous if codings >= SERIAL_BELOW else 1
+    numba.set_num_threads(threads)
+    try:
+        with numba.parallel_chunksize(1):
+            yield 8 * threads if threads > 1 else 1
+    finally:
+        numba.set_num_threads(previous)
 
 
 def _prepare_signals(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -111,7 +132,7 @@ def _prepare_signals(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 # kernels
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _gram(D):  # pragma: no cover - compiled
     """Gram matrix D^T D of a (d, K) dictionary, bit-symmetric; float64 whatever D's dtype."""
     d, K = D.shape
@@ -126,7 +147,7 @@ def _gram(D):  # pragma: no cover - compiled
     return G
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _workspace(K, T):  # pragma: no cover - compiled
     c = np.empty((K, BLOCK))
     delta = np.empty((K, BLOCK))
@@ -148,7 +169,7 @@ def _workspace(K, T):  # pragma: no cover - compiled
 # proving the arrays do not overlap and does not vectorise them.
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _correlations(D, F, c):  # pragma: no cover - compiled
     """c[k, b] = <d_k, f_b>, summed in the order t = 0, 1, ..., d - 1.
 
@@ -189,7 +210,7 @@ def _correlations(D, F, c):  # pragma: no cover - compiled
                 ck[b] += a * ft[b]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _select(G, c, delta, best, bi):  # pragma: no cover - compiled
     """bi[b] = argmax_k |c[k, b]| over selectable atoms (lowest index among exact ties), -1 if none."""
     K = c.shape[0]
@@ -207,7 +228,7 @@ def _select(G, c, delta, best, bi):  # pragma: no cover - compiled
             bi[b] = k if take else bi[b]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _subtract_gain(err, best, delta, bi):  # pragma: no cover - compiled
     """Errors-only last step: err -= c_j^2 / delta_j for the selected atom j = bi[b] (|c_j| = best[b])."""
     for b in range(BLOCK):
@@ -215,7 +236,7 @@ def _subtract_gain(err, best, delta, bi):  # pragma: no cover - compiled
         err[b] -= best[b] * best[b] / delta[j, b] if bi[b] >= 0 else 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _take_step(s, c, delta, w, sel, z, Rm, err, bi, invl, aux):  # pragma: no cover - compiled
     """Add atom bi[b] to lane b's support; a lane with none selectable takes a no-op step (z=0, R_ss=1)."""
     sel[s, :] = bi
@@ -239,14 +260,10 @@ def _take_step(s, c, delta, w, sel, z, Rm, err, bi, invl, aux):  # pragma: no co
             Rr[b] = w[r, bi[b], b] * (1.0 if sel[s, b] >= 0 else 0.0)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _projections(s, G, w, bi, invl, k, out):  # pragma: no cover - compiled
     """out[b] = <d_k, q_s>: atom k on the s-th orthonormalised selected atom of lane b."""
     gk = G[k]  # G is symmetric: row k is column k, contiguous
-    if s == 0:
-        for b in range(BLOCK):
-            out[b] = gk[bi[b]] * invl[b]
-        return
     for b in range(BLOCK):
         out[b] = gk[bi[b]]
     for r in range(s):
@@ -257,7 +274,7 @@ def _projections(s, G, w, bi, invl, k, out):  # pragma: no cover - compiled
         out[b] *= invl[b]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _update(s, G, c, delta, w, z, bi, invl):  # pragma: no cover - compiled
     """Correlations with the new residual and squared norms of the atoms' parts orthogonal to the support."""
     K = c.shape[0]
@@ -274,9 +291,12 @@ def _update(s, G, c, delta, w, z, bi, invl):  # pragma: no cover - compiled
             dk[b] = dk[b] - wsk[b] * wsk[b] if bi[b] != k else -1.0
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _update_select_gain(s, G, c, delta, w, z, bi, invl, best, bi2, wrow, err):  # pragma: no cover - compiled
     """_update fused with the errors-only last step: select on the updated values without storing them."""
+    if s == 0:
+        _update_select_gain_first(G, c, delta, z, bi, invl, best, bi2, wrow, err)
+        return
     K = c.shape[0]
     zs = z[s]
     for b in range(BLOCK):
@@ -294,6 +314,7 @@ def _update_select_gain(s, G, c, delta, w, z, bi, invl, best, bi2, wrow, err):  
             take = v > best[b]
             best[b] = v if take else best[b]
             bi2[b] = k if take else bi2[b]
+    # the gain of the winner, its projection recomputed exactly as in _projections
     for b in range(BLOCK):
         if bi2[b] >= 0:
             j, k = bi[b], bi2[b]
@@ -304,7 +325,64 @@ def _update_select_gain(s, G, c, delta, w, z, bi, invl, best, bi2, wrow, err):  
             err[b] -= best[b] * best[b] / (delta[k, b] - wk * wk)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
+def _update_select_gain_first(G, c, delta, z, bi, invl, best, bi2, wrow, err):  # pragma: no cover - compiled
+    """_update_select_gain after the first step (T = 2, the paper's setting): the hot loop of score_many."""
+    K = c.shape[0]
+    zs = z[0]
+    for b in range(BLOCK):
+        best[b] = -1.0
+        bi2[b] = -1
+    for k in range(K):
+        tk = DEPENDENCE_TOL * G[k, k]
+        ck = c[k]
+        dk = delta[k]
+        gk = G[k]  # G is symmetric: row k is column k, contiguous
+        for b in range(BLOCK):
+            wrow[b] = gk[bi[b]] * invl[b]
+        for b in range(BLOCK):
+            wk = wrow[b]
+            cv = ck[b] - zs[b] * wk
+            dv = dk[b] - wk * wk if bi[b] != k else -1.0
+            v = abs(cv) if dv > tk else -1.0
+            take = v > best[b]
+            best[b] = v if take else best[b]
+            bi2[b] = k if take else bi2[b]
+    for b in range(BLOCK):
+        k = max(bi2[b], 0)
+        wk = G[bi[b], k] * invl[b]
+        dv = delta[k, b] - wk * wk
+        err[b] -= best[b] * best[b] / dv if bi2[b] >= 0 else 0.0
+
+
+@njit(cache=True, error_model="numpy")
+def _record_last_step(s, G, c, delta, w, sel, z, Rm, bi, bi2, invl):  # pragma: no cover - compiled
+    """Codes for the last step after _update_select_gain chose atom bi2[b]: recompute its projection,
+    correlation and delta (exactly as there) and record them as _take_step would."""
+    p = s - 1  # the step whose update was fused
+    for b in range(BLOCK):
+        k = bi2[b]
+        sel[s, b] = k
+        if k < 0:
+            z[s, b] = 0.0
+            Rm[s, s, b] = 1.0
+            for r in range(s):
+                Rm[r, s, b] = 0.0
+            continue
+        j = bi[b]
+        wk = G[j, k]
+        for r in range(p):
+            wk -= w[r, j, b] * w[r, k, b]
+        wk *= invl[b]
+        L = np.sqrt(delta[k, b] - wk * wk)
+        z[s, b] = (c[k, b] - z[p, b] * wk) / L
+        Rm[s, s, b] = L
+        for r in range(p):
+            Rm[r, s, b] = w[r, k, b]
+        Rm[p, s, b] = wk
+
+
+@njit(cache=True, error_model="numpy")
 def _omp_block(D, G, F, norms2, T, ws, want_codes):  # pragma: no cover - compiled
     """Batch-OMP (Cholesky form) of one (d, BLOCK) panel ``F`` of signals, squared norms ``norms2 (BLOCK,)``.
 
@@ -332,15 +410,17 @@ def _omp_block(D, G, F, norms2, T, ws, want_codes):  # pragma: no cover - compil
         _take_step(s, c, delta, w, sel, z, Rm, err, bi, invl, aux)
         if s == T - 1:
             break
-        if s == T - 2 and not want_codes:
+        if s == T - 2:
             _update_select_gain(s, G, c, delta, w, z, bi, invl, best, bi2, wrow, err)
+            if want_codes:
+                _record_last_step(s + 1, G, c, delta, w, sel, z, Rm, bi, bi2, invl)
             break
         _update(s, G, c, delta, w, z, bi, invl)
     for b in range(BLOCK):
         err[b] = max(err[b], 0.0)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _back_substitute(ws, T, b, coef):  # pragma: no cover - compiled
     """Coefficients on the selected atoms of lane b: solve R g = z."""
     z = ws[4]
@@ -352,12 +432,12 @@ def _back_substitute(ws, T, b, coef):  # pragma: no cover - compiled
         coef[s] = acc / Rm[s, s, b]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _task_range(task, n_tasks, n_items):  # pragma: no cover - compiled
     return (task * n_items) // n_tasks, ((task + 1) * n_items) // n_tasks
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True, cache=True, error_model="numpy")
 def _omp_codes_kernel(D, G, FT, norms2, T, codes, errors, n_tasks):  # pragma: no cover - compiled
     d, K = D.shape
     n_blocks = FT.shape[0]
@@ -381,25 +461,7 @@ def _omp_codes_kernel(D, G, FT, norms2, T, codes, errors, n_tasks):  # pragma: n
                 errors[start + b] = err[b]
 
 
-@njit(parallel=True, cache=True)
-def _omp_errors_kernel(D, G, FT, norms2, T, errors, n_tasks):  # pragma: no cover - compiled
-    d, K = D.shape
-    n_blocks = FT.shape[0]
-    n = errors.shape[0]
-    n_tasks = min(n_blocks, n_tasks)
-    for task in prange(n_tasks):
-        ws = _workspace(K, T)
-        lo, hi = _task_range(task, n_tasks, n_blocks)
-        for blk in range(lo, hi):
-            start = blk * BLOCK
-            nb = min(BLOCK, n - start)
-            _omp_block(D, G, FT[blk], norms2[blk], T, ws, False)
-            err = ws[6]
-            for b in range(nb):
-                errors[start + b] = err[b]
-
-
-@njit(parallel=True, cache=True)
+@njit(parallel=True, cache=True, error_model="numpy")
 def _exact_errors_kernel(D, G, X, T, errors, n_tasks):  # pragma: no cover - compiled
     """Best support of size <= T (T in {1, 2}) by enumeration; ``errors`` holds greedy's on entry."""
     d, K = D.shape
@@ -436,34 +498,33 @@ def _exact_errors_kernel(D, G, X, T, errors, n_tasks):  # pragma: no cover - com
             errors[i] = min(errors[i], max(norm2 - best_gain, 0.0))
 
 
-@njit(parallel=True, cache=True)
-def _prepare_dictionaries(dictionaries, n_tasks):  # pragma: no cover - compiled
-    """float64 copies (S, d, K) and Gram matrices (S, K, K), each computed once per dictionary.
-
-    Used by ``similarity.score_many``. The kernels that call ``_omp_block`` live in this file because numba's
-    cache is invalidated per source file: a kernel cached from another file would keep a stale copy.
-    """
+@njit(parallel=True, cache=True, error_model="numpy")
+def _grams(dictionaries, n_tasks):  # pragma: no cover - compiled
+    """Gram matrices (S, K, K) of float64 dictionaries (S, d, K), each computed once."""
     S, d, K = dictionaries.shape
-    D64 = np.empty((S, d, K))
     G = np.empty((S, K, K))
     n_tasks = min(S, n_tasks)
     for task in prange(n_tasks):
         lo, hi = _task_range(task, n_tasks, S)
         for s in range(lo, hi):
-            for t in range(d):
-                for k in range(K):
-                    D64[s, t, k] = np.float64(dictionaries[s, t, k])
-            G[s] = _gram(D64[s])
-    return D64, G
+            G[s] = _gram(dictionaries[s])
+    return G
 
 
-@njit(parallel=True, cache=True)
-def _score_kernel(D64, G, FT, norms2, n, T, n_tasks):  # pragma: no cover - compiled
-    """Sum of greedy-OMP errors per (dictionary, descriptor block): (S, n_blocks), one pass, no (S, K, n)."""
+@njit(parallel=True, cache=True, error_model="numpy")
+def _score_kernel(D64, G, FT, norms2, n, T, errors, n_tasks):  # pragma: no cover - compiled
+    """Greedy-OMP error sums per (dictionary, descriptor block), (S, n_blocks): one pass, no (S, K, n).
+
+    With S = 1 and ``errors`` of shape (n,), the per-signal errors are written there too.
+
+    Used by ``similarity`` as well. The kernels that call ``_omp_block`` live in this file because numba's
+    cache is invalidated per source file: a kernel cached from another file would keep a stale copy.
+    """
     S, d, K = D64.shape
     n_blocks = FT.shape[0]
     n_items = S * n_blocks
     partial = np.empty((S, n_blocks))
+    per_signal = errors.shape[0] == n and S == 1
     n_tasks = min(n_items, n_tasks)
     for task in prange(n_tasks):
         ws = _workspace(K, T)
@@ -479,6 +540,9 @@ def _score_kernel(D64, G, FT, norms2, n, T, n_tasks):  # pragma: no cover - comp
             for b in range(nb):
                 acc += err[b]
             partial[s, blk] = acc
+            if per_signal:
+                for b in range(nb):
+                    errors[start + b] = err[b]
     return partial
 
 
@@ -523,7 +587,8 @@ def omp(dictionary: np.ndarray, signals: np.ndarray, sparsity: int) -> np.ndarra
     codes = np.zeros((X.shape[0], D.shape[1]))
     errors = np.empty(X.shape[0])
     if X.shape[0]:
-        _omp_codes_kernel(D, _gram(D), FT, norms2, T, codes, errors, _n_tasks())
+        with _parallelism(X.shape[0]) as n_tasks:
+            _omp_codes_kernel(D, _gram(D), FT, norms2, T, codes, errors, n_tasks)
     return codes
 
 
@@ -565,9 +630,12 @@ def omp_errors(dictionary: np.ndarray, signals: np.ndarray, sparsity: int, exact
     errors = np.empty(X.shape[0])
     if X.shape[0]:
         G = _gram(D)
-        _omp_errors_kernel(D, G, FT, norms2, T, errors, _n_tasks())
+        with _parallelism(X.shape[0]) as n_tasks:
+            _score_kernel(D[None], G[None], FT, norms2, X.shape[0], T, errors, n_tasks)
         if exact:
-            _exact_errors_kernel(D, G, np.ascontiguousarray(X, dtype=np.float64), T, errors, _n_tasks())
+            X64 = np.ascontiguousarray(X, dtype=np.float64)
+            with _parallelism(X.shape[0] * D.shape[1]) as n_tasks:
+                _exact_errors_kernel(D, G, X64, T, errors, n_tasks)
     return errors
 
 
@@ -575,7 +643,7 @@ def omp_errors(dictionary: np.ndarray, signals: np.ndarray, sparsity: int, exact
 # K-SVD
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True, cache=True, error_model="numpy")
 def _ksvd_code_kernel(D, G, X, FT, norms2, T, support, coef, R, n_tasks):  # pragma: no cover - compiled
     """Sparse-coding stage: OMP for every signal; a signal keeps its previous code if that one is better."""
     d, K = D.shape
@@ -592,8 +660,14 @@ def _ksvd_code_kernel(D, G, X, FT, norms2, T, support, coef, R, n_tasks):  # pra
             nb = min(BLOCK, n - start)
             _omp_block(D, G, FT[blk], norms2[blk], T, ws, True)
             sel = ws[3]
+            err = ws[6]
             for b in range(nb):
                 i = start + b
+                e_old = 0.0
+                for t in range(d):
+                    e_old += R[i, t] * R[i, t]
+                if not err[b] < e_old:  # the Cholesky estimate screens; the explicit residual decides
+                    continue
                 _back_substitute(ws, T, b, g)
                 for t in range(d):
                     r[t] = X[i, t]
@@ -603,10 +677,8 @@ def _ksvd_code_kernel(D, G, X, FT, norms2, T, support, coef, R, n_tasks):  # pra
                         for t in range(d):
                             r[t] -= g[s] * D[t, k]
                 e_new = 0.0
-                e_old = 0.0
                 for t in range(d):
                     e_new += r[t] * r[t]
-                    e_old += R[i, t] * R[i, t]
                 if e_new < e_old:
                     for s in range(T):
                         support[i, s] = sel[s, b]
@@ -615,7 +687,7 @@ def _ksvd_code_kernel(D, G, X, FT, norms2, T, support, coef, R, n_tasks):  # pra
                         R[i, t] = r[t]
 
 
-@njit(cache=True, fastmath={"reassoc", "contract"})
+@njit(cache=True, error_model="numpy", fastmath={"reassoc", "contract"})
 def _row_gram(E, m):  # pragma: no cover - compiled
     """E[:, :m] E[:, :m]^T (d, d). Reassociation lets the long dot products vectorise; the order is fixed by
     the compiled code, so the result is still deterministic."""
@@ -633,10 +705,12 @@ def _row_gram(E, m):  # pragma: no cover - compiled
     return M
 
 
-@njit(cache=True)
-def _ksvd_update_kernel(D, support, coef, R):  # pragma: no cover - compiled
+@njit(cache=True, error_model="numpy")
+def _ksvd_update_kernel(D, support, coef, R, users, slots, E, x):  # pragma: no cover - compiled
     """Dictionary-update stage: exact rank-1 SVD update of each atom over its users, in atom order.
 
+    ``users``, ``slots`` (n T,), ``E`` (d, n T) and ``x`` (n T,) are work buffers, allocated once per fit
+    (a fresh 1.6 MB ``E`` per iteration costs page faults worth a tenth of the update).
     Returns a (K,) bool mask of atoms to replace: unused ones, and the later atom of each near-duplicate pair.
     """
     n, T = support.shape
@@ -649,8 +723,6 @@ def _ksvd_update_kernel(D, support, coef, R):  # pragma: no cover - compiled
                 offsets[k + 1] += 1
     for k in range(K):
         offsets[k + 1] += offsets[k]
-    users = np.empty(offsets[K], dtype=np.int64)
-    slots = np.empty(offsets[K], dtype=np.int64)
     fill = offsets[:K].copy()
     for i in range(n):
         for s in range(T):
@@ -660,8 +732,6 @@ def _ksvd_update_kernel(D, support, coef, R):  # pragma: no cover - compiled
                 slots[fill[k]] = s
                 fill[k] += 1
     replace = np.zeros(K, dtype=np.bool_)
-    E = np.empty((d, max(offsets[K], 1)))  # E_k^T, one column per user of atom k
-    x = np.empty(E.shape[1])
     old = np.empty(d)
     for k in range(K):
         lo, hi = offsets[k], offsets[k + 1]
@@ -710,7 +780,7 @@ def _ksvd_update_kernel(D, support, coef, R):  # pragma: no cover - compiled
     return replace
 
 
-@njit(cache=True, fastmath={"reassoc", "contract"})
+@njit(cache=True, error_model="numpy", fastmath={"reassoc", "contract"})
 def _mean_squared_rows(R):  # pragma: no cover - compiled
     """Mean squared row norm; reassociated (vectorised) in an order fixed by the compiled code."""
     flat = R.reshape(-1)
@@ -720,7 +790,7 @@ def _mean_squared_rows(R):  # pragma: no cover - compiled
     return acc / R.shape[0]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _pick_distinct(Xn, order, atoms, n_taken):  # pragma: no cover - compiled
     """Append to ``atoms (K, d)`` the rows of ``Xn`` in ``order`` that are no near-duplicate of one taken."""
     K, d = atoms.shape
@@ -856,6 +926,12 @@ def ksvd(
         ``dictionary (d, K)`` with unit-norm columns, ``errors (n_iter,)``, ``n_iter``, ``converged``,
         ``replaced (n_iter,)``.
 
+    Raises
+    ------
+    ValueError
+        ``signals`` not a finite real (n, d) array with n, d >= 1, or an argument out of range; the message
+        holds the bad value. Fewer (distinct) signals than atoms is not an error (see Notes).
+
     Notes
     -----
     K-SVD of Aharon, Elad and Bruckstein [1]_, each iteration:
@@ -871,7 +947,10 @@ def ksvd(
 
     The initial atoms are distinct training signals (pairwise ``|cos| <= 0.99``) drawn in the order of
     ``rng.permutation``; when the signals have fewer distinct directions than K, the rest are random unit
-    vectors from the same ``rng``. ``errors[i]`` is the mean of ``||f_j - D g_j||^2`` after iteration i.
+    vectors from the same ``rng``. A replacement signal must be badly represented (squared residual above
+    1e-10 of its energy) and no near-duplicate of an atom; when none is left an unused atom stays as it is and
+    a near-duplicate one becomes a random unit vector. Zero signals keep the zero code. ``errors[i]`` is the
+    mean of ``||f_j - D g_j||^2`` after iteration i.
 
     References
     ----------
@@ -893,25 +972,29 @@ def ksvd(
     support = np.full((X.shape[0], T), -1, dtype=np.int64)
     coef = np.zeros((X.shape[0], T))
     R = X.copy()
-    n_tasks = _n_tasks()
+    users = np.empty(X.shape[0] * T, dtype=np.int64)
+    slots = np.empty(X.shape[0] * T, dtype=np.int64)
+    E = np.empty((X.shape[1], X.shape[0] * T))  # E_k^T of the atom being updated, one column per user
+    x = np.empty(X.shape[0] * T)
     errors = np.empty(int(max_iter))
     replaced = np.zeros(int(max_iter), dtype=np.int64)
     converged = False
     stall = 0
     it = 0
-    for it in range(int(max_iter)):
-        _ksvd_code_kernel(D, _gram(D), X, FT, norms2, T, support, coef, R, n_tasks)
-        replace = _ksvd_update_kernel(D, support, coef, R)
-        if replace.any():
-            replaced[it] = _replace_atoms(D, replace, X, flat_norms2, support, coef, R, rng)
-        errors[it] = _mean_squared_rows(R)
-        if it > 0:
-            prev = errors[it - 1]
-            rel = (prev - errors[it]) / prev if prev > 0.0 else 0.0
-            stall = 0 if replaced[it] else (stall + 1 if rel < tol else 0)
-            if tol > 0 and stall >= PATIENCE:
-                converged = True
-                break
+    with _parallelism(X.shape[0]) as n_tasks:
+        for it in range(int(max_iter)):
+            _ksvd_code_kernel(D, _gram(D), X, FT, norms2, T, support, coef, R, n_tasks)
+            replace = _ksvd_update_kernel(D, support, coef, R, users, slots, E, x)
+            if replace.any():
+                replaced[it] = _replace_atoms(D, replace, X, flat_norms2, support, coef, R, rng)
+            errors[it] = _mean_squared_rows(R)
+            if it > 0:
+                prev = errors[it - 1]
+                rel = (prev - errors[it]) / prev if prev > 0.0 else 0.0
+                stall = 0 if replaced[it] else (stall + 1 if rel < tol else 0)
+                if tol > 0 and stall >= PATIENCE:
+                    converged = True
+                    break
     n_iter = it + 1
     return KSVDResult(
         dictionary=D,

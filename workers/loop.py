@@ -19,6 +19,8 @@ from sqlalchemy import Engine
 from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 
+from app.logs import configure_logging
+from app.logs import job_id as current_job_id
 from app.settings import Settings, get_settings
 from app.store.blobs import BlobStore
 from app.store.db import make_engine, session_factory, transaction
@@ -48,10 +50,12 @@ class JobContext:
 
     def complete(self, job: ClaimedJob, write: Callable[[Session], None]) -> None:
         """Mark ``job`` done and apply ``write`` in one transaction; ``LeaseLost`` if it is not ours."""
+        duration = None
         if self.worker is not None:
             self.worker.interruptible = False  # from here on SIGTERM waits for the commit
+            duration = time.perf_counter() - self.worker.job_started
         with transaction(self.writer) as session:
-            if not finish_job(session, job):
+            if not finish_job(session, job, duration):
                 raise LeaseLost(f"job {job.id} is no longer owned by {job.lease_owner}")
             write(session)
 
@@ -76,6 +80,7 @@ class Worker:
         self.owner = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
         self.stopping = False
         self.interruptible = False
+        self.job_started = time.perf_counter()
 
     # signals ----------------------------------------------------------------------------------------------
     def install_signal_handlers(self) -> None:
@@ -124,10 +129,23 @@ class Worker:
             log.warning("marked %d job(s) failed after their last lease expired", failed)
 
     def run_job(self, job: ClaimedJob) -> None:
-        log.info("job %s (shape %s) attempt %s claimed by %s", job.id, job.shape_id, job.attempts, self.owner)
+        token = current_job_id.set(job.id)
+        try:
+            self._run_job(job)
+        finally:
+            current_job_id.reset(token)
+
+    def _elapsed(self) -> float:
+        return time.perf_counter() - self.job_started
+
+    def _run_job(self, job: ClaimedJob) -> None:
+        log.info(
+            "job claimed",
+            extra={"shape_id": job.shape_id, "attempt": job.attempts, "worker": self.owner},
+        )
         heartbeat = _Heartbeat(self.writer, job, self.settings.job_lease_s)
         heartbeat.start()
-        started = time.perf_counter()
+        started = self.job_started = time.perf_counter()
         try:
             self.interruptible = True
             try:
@@ -143,18 +161,22 @@ class Worker:
             log.warning("job %s: %s; results discarded", job.id, exc)
         except ShapeError as exc:
             message = exc.message
-            self._settle(lambda s: fail_job(s, job, message))
-            log.info("job %s failed: %s", job.id, message)
+            self._settle(lambda s: fail_job(s, job, message, self._elapsed()))
+            log.info("job failed: the mesh was rejected", extra={"shape_id": job.shape_id, "reason": message})
         except Exception as exc:  # an unexpected error is retried with backoff, up to the limit
             reason = f"{type(exc).__name__}: {exc}"
             log.exception("job %s attempt %s raised", job.id, job.attempts)
             if job.attempts >= self.settings.job_max_attempts:
-                self._settle(lambda s: fail_job(s, job, f"gave up after {job.attempts} attempts: {reason}"))
+                final = f"gave up after {job.attempts} attempts: {reason}"
+                self._settle(lambda s: fail_job(s, job, final, self._elapsed()))
             else:
                 delay = self.settings.job_backoff_s * 2 ** (job.attempts - 1)
                 self._settle(lambda s: retry_job(s, job, reason, delay))
         else:
-            log.info("job %s done in %.2f s", job.id, time.perf_counter() - started)
+            log.info(
+                "job done",
+                extra={"shape_id": job.shape_id, "duration_s": round(time.perf_counter() - started, 3)},
+            )
         finally:
             heartbeat.stop()
 
@@ -193,7 +215,7 @@ class _Heartbeat(threading.Thread):
 
 # processes --------------------------------------------------------------------------------------------------
 def _configure_logging(settings: Settings) -> None:
-    logging.basicConfig(level=settings.log_level, format="%(asctime)s %(levelname)s %(name)s %(message)s")
+    configure_logging(settings.log_level, settings.log_format)
 
 
 def worker_process() -> None:
@@ -204,6 +226,10 @@ def worker_process() -> None:
     settings = get_settings()
     _configure_logging(settings)
     import trimesh  # noqa: F401  (loaded once at start, not inside the first job)
+
+    from app.mesh_limits import harden_decoders
+
+    harden_decoders()
 
     pin_loaded_libraries()
     worker = Worker(settings)

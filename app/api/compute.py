@@ -17,10 +17,12 @@ from app.errors import ServiceUnavailable
 
 
 def _init_child() -> None:
+    from app.mesh_limits import harden_decoders
     from workers.threads import pin_environment, pin_loaded_libraries
 
     pin_environment()
     pin_loaded_libraries()
+    harden_decoders()
 
 
 def _warm_up() -> bool:
@@ -98,11 +100,19 @@ class QueryPool:
 # ---- functions executed in the children --------------------------------------------------------------------
 
 
-def validate_mesh(data: bytes, fmt: str) -> dict[str, int]:
-    """Parse and clean an upload (raises ``InvalidMeshError``); returns its sizes."""
+def validate_mesh(data: bytes, fmt: str, limits: Any = None) -> dict[str, int]:
+    """Parse and clean an upload (raises ``InvalidMeshError``, or ``PayloadTooLarge`` past ``limits``).
+
+    ``limits`` (``MeshLimits``) are checked on the parsed counts (the cleaning report's input sizes; merged
+    vertices for STL, which repeats every corner) -- the header was checked before parsing.
+    """
+    from app.mesh_limits import check_counts
     from sparseshape import InvalidMeshError, load_mesh, pipeline
 
     mesh = load_mesh(data, fmt)
+    if limits is not None:
+        parsed_vertices = mesh.n_vertices if fmt == "stl" else mesh.report.input_vertices
+        check_counts(parsed_vertices, mesh.report.input_faces, limits, stage="after parsing")
     minimum = getattr(pipeline, "MIN_VERTICES", 20)
     if mesh.n_vertices < minimum:  # describe would refuse it; say so now rather than from a worker
         raise InvalidMeshError(
@@ -121,15 +131,24 @@ def clean_mesh_arrays(data: bytes, fmt: str) -> tuple[Any, Any]:
 
 
 def search_upload(
-    data: bytes, fmt: str, params: Any, dictionaries: Any, explain_dictionary: Any | None
+    data: bytes,
+    fmt: str,
+    params: Any,
+    dictionaries: Any,
+    explain_dictionary: Any | None,
+    limits: Any = None,
 ) -> dict[str, Any]:
     """Describe a query mesh, score it against ``dictionaries`` (S, d, K); optionally explain one."""
     import numpy as np
 
+    from app.mesh_limits import check_counts
     from sparseshape import describe_query, load_mesh, reconstruction_errors
 
     started = time.perf_counter()
     mesh = load_mesh(data, fmt)
+    if limits is not None:
+        parsed_vertices = mesh.n_vertices if fmt == "stl" else mesh.report.input_vertices
+        check_counts(parsed_vertices, mesh.report.input_faces, limits, stage="after parsing")
     query = describe_query(mesh, params)
     describe_s = time.perf_counter() - started
     result = score_descriptors(query.descriptors, params, dictionaries)

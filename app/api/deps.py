@@ -7,15 +7,17 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Annotated
 
-from fastapi import Depends, Request
+from fastapi import Depends, Path, Request
 from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.api.compute import QueryPool
-from app.errors import Unauthorized
+from app.api.schemas import ErrorBody
+from app.errors import Forbidden, Unauthorized
 from app.settings import Settings
 from app.store.blobs import BlobStore
 from app.store.index import ShapeIndex
+from app.store.keys import ApiKeyRepository, KeyCheck
 
 if TYPE_CHECKING:
     from sparseshape import Params
@@ -62,14 +64,49 @@ def get_session(request: Request, services: ServicesDep) -> Iterator[Session]:
 SessionDep = Annotated[Session, Depends(get_session)]
 
 
-def require_write_access(request: Request, services: ServicesDep) -> None:
-    """With ``SPARSESHAPE_API_KEYS`` set, writes need ``Authorization: Bearer <key>`` (issue 7 extends)."""
-    keys = services.settings.api_keys
-    if not keys:
-        return
+# Row ids are 32-bit integers in both databases: a larger id is a client error, never a database overflow.
+MAX_ID = 2**31 - 1
+ShapeId = Annotated[int, Path(ge=1, le=MAX_ID, description="shape id")]
+JobId = Annotated[int, Path(ge=1, le=MAX_ID, description="job id")]
+
+AUTH_ERRORS: dict[int | str, dict[str, object]] = {
+    401: {"model": ErrorBody, "description": "keys are configured and none (or an unknown one) was sent"},
+    403: {"model": ErrorBody, "description": "the key was revoked"},
+}
+
+
+def check_api_key(request: Request, services: Services) -> None:
+    """With keys configured (``SPARSESHAPE_API_KEYS`` or the ``api_keys`` table), demand a valid one.
+
+    401 without a key or with an unknown one, 403 with a revoked one. Comparisons are constant time; the key
+    is never logged (nor is the Authorization header).
+    """
+    env_keys = services.settings.api_keys
     scheme, _, token = request.headers.get("authorization", "").partition(" ")
-    if scheme.lower() != "bearer" or not any(hmac.compare_digest(token.strip(), key) for key in keys):
-        raise Unauthorized("this endpoint needs 'Authorization: Bearer <api key>'")
+    token = token.strip() if scheme.lower() == "bearer" else ""
+    if token and any(hmac.compare_digest(token.encode(), key.encode()) for key in env_keys):
+        return
+    with services.reader() as session:
+        repo = ApiKeyRepository(session)
+        if not env_keys and not repo.any():
+            return  # keys are off: the embedded local default
+        outcome = repo.check(token) if token else KeyCheck.UNKNOWN
+    if outcome is KeyCheck.VALID:
+        return
+    if outcome is KeyCheck.REVOKED:
+        raise Forbidden("this API key has been revoked")
+    raise Unauthorized("this endpoint needs 'Authorization: Bearer <api key>'")
+
+
+def require_write_access(request: Request, services: ServicesDep) -> None:
+    check_api_key(request, services)
+
+
+def require_search_access(request: Request, services: ServicesDep) -> None:
+    """Searches are open unless ``SPARSESHAPE_AUTH_SEARCH`` is set (then as for writes)."""
+    if services.settings.auth_search:
+        check_api_key(request, services)
 
 
 WriteAccess = Depends(require_write_access)
+SearchAccess = Depends(require_search_access)

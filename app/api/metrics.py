@@ -1,20 +1,24 @@
-"""/metrics in Prometheus text format: request latency, queue depth and shapes by status, index size."""
+"""/metrics in Prometheus text format: request latency, queue depth and shapes by status, job durations,
+index size. The store figures are read from the database on each scrape, so they cover every worker."""
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable, Iterator
 
 from fastapi import APIRouter, Request, Response
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Histogram, generate_latest
-from prometheus_client.core import GaugeMetricFamily
+from prometheus_client.core import GaugeMetricFamily, HistogramMetricFamily
 from prometheus_client.registry import Collector
-from sqlalchemy import func, select
+from sqlalchemy import case, func, select
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from app.store.models import Job, Shape
+from app.store.models import Job, JobStatus, Shape, utcnow
 
 router = APIRouter(tags=["health"])
+log = logging.getLogger("sparseshape.api")
+JOB_BUCKETS = (0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120, 300, 600)
 
 
 class _StoreCollector(Collector):
@@ -23,22 +27,56 @@ class _StoreCollector(Collector):
     def __init__(self, services: Callable[[], object | None]) -> None:
         self._services = services
 
-    def collect(self) -> Iterator[GaugeMetricFamily]:
+    def collect(self) -> Iterator[GaugeMetricFamily | HistogramMetricFamily]:
         services = self._services()
         if services is None:
             return
-        jobs = GaugeMetricFamily("sparseshape_jobs", "Jobs by status", labels=["status"])
-        shapes = GaugeMetricFamily("sparseshape_shapes", "Shapes by status", labels=["status"])
-        with services.engine.connect() as connection:  # type: ignore[attr-defined]
-            for status, count in connection.execute(select(Job.status, func.count()).group_by(Job.status)):
-                jobs.add_metric([status], count)
-            for status, count in connection.execute(
-                select(Shape.status, func.count()).group_by(Shape.status)
-            ):
-                shapes.add_metric([status], count)
+        up = GaugeMetricFamily("sparseshape_database_up", "Whether the last scrape could read the database")
+        try:
+            families = self._store_families(services)
+        except Exception:  # a scrape during a database outage still answers, with database_up 0
+            log.warning("metrics: the database could not be read", exc_info=True)
+            families = []
+        up.add_metric([], 1.0 if families else 0.0)
         index = GaugeMetricFamily("sparseshape_index_size", "Dictionaries in the search index")
         index.add_metric([], services.index.snapshot().size)  # type: ignore[attr-defined]
-        yield from (jobs, shapes, index)
+        yield from (*families, up, index)
+
+    def _store_families(self, services: object) -> list[GaugeMetricFamily | HistogramMetricFamily]:
+        jobs = GaugeMetricFamily("sparseshape_jobs", "Jobs (queue depth) by status", labels=["status"])
+        shapes = GaugeMetricFamily("sparseshape_shapes", "Shapes by status", labels=["status"])
+        oldest = GaugeMetricFamily(
+            "sparseshape_oldest_queued_job_age_seconds", "Age of the oldest queued job"
+        )
+        with services.engine.connect() as connection:  # type: ignore[attr-defined]
+            job_counts = dict(connection.execute(select(Job.status, func.count()).group_by(Job.status)).all())
+            for status in JobStatus:
+                jobs.add_metric([status.value], job_counts.get(status.value, 0))
+            shape_counts = dict(
+                connection.execute(select(Shape.status, func.count()).group_by(Shape.status)).all()
+            )
+            for status in ("queued", "processing", "ready", "failed"):
+                shapes.add_metric([status], shape_counts.get(status, 0))
+            first = connection.execute(
+                select(func.min(Job.created_at)).where(Job.status == JobStatus.QUEUED)
+            ).scalar()
+            oldest.add_metric([], (utcnow() - first).total_seconds() if first is not None else 0.0)
+            durations = _job_durations(connection)
+        return [jobs, shapes, oldest, durations]
+
+
+def _job_durations(connection) -> HistogramMetricFamily:  # type: ignore[no-untyped-def]
+    """Run time of finished jobs (the attempt that finished them), as a histogram built in one query."""
+    finished = Job.duration_s.is_not(None)
+    columns = [func.sum(case((Job.duration_s <= bound, 1), else_=0)) for bound in JOB_BUCKETS]
+    row = connection.execute(
+        select(func.count(), func.coalesce(func.sum(Job.duration_s), 0.0), *columns).where(finished)
+    ).one()
+    total, seconds = int(row[0]), float(row[1])
+    buckets = [(str(bound), int(value or 0)) for bound, value in zip(JOB_BUCKETS, row[2:], strict=True)]
+    family = HistogramMetricFamily("sparseshape_job_duration_seconds", "Run time of finished jobs")
+    family.add_metric([], buckets + [("+Inf", total)], seconds)
+    return family
 
 
 class Metrics:

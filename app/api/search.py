@@ -9,17 +9,21 @@ import numpy as np
 from fastapi import APIRouter, File, Form, Query, UploadFile
 
 from app.api import compute
-from app.api.deps import Services, ServicesDep, SessionDep
+from app.api.deps import AUTH_ERRORS, MAX_ID, SearchAccess, Services, ServicesDep, SessionDep, ShapeId
 from app.api.schemas import ErrorBody, Explain, Match, SearchResponse
-from app.api.uploads import detect_format, read_upload, safe_filename
+from app.api.uploads import clean_text, detect_format, read_upload, safe_filename
 from app.errors import Conflict, InvalidInput, NotFound
+from app.mesh_limits import MeshLimits, check_declared_sizes
 from app.store.index import IndexSnapshot, top_k
 from app.store.models import ShapeStatus
 from app.store.repositories import ShapeRepository
 
 router = APIRouter(tags=["search"])
 
-_ERRORS: dict[int | str, dict[str, Any]] = {code: {"model": ErrorBody} for code in (404, 413, 415, 422, 503)}
+_ERRORS: dict[int | str, dict[str, Any]] = {
+    **{code: {"model": ErrorBody} for code in (404, 409, 413, 415, 422, 503)},
+    **AUTH_ERRORS,  # only with SPARSESHAPE_AUTH_SEARCH
+}
 
 
 def _check_top_k(services: Services, value: int) -> int:
@@ -28,21 +32,25 @@ def _check_top_k(services: Services, value: int) -> int:
     return value
 
 
-@router.post("/v1/search", response_model=SearchResponse, responses=_ERRORS)
+@router.post("/v1/search", response_model=SearchResponse, responses=_ERRORS, dependencies=[SearchAccess])
 def search(
     services: ServicesDep,
     file: Annotated[UploadFile, File(description="the query mesh (full or partial)")],
-    top_k: Annotated[int, Form()] = 10,
-    label: Annotated[str | None, Form()] = None,
+    top_k: Annotated[int, Form(ge=1, description="at most SPARSESHAPE_TOP_K_MAX (default 100)")] = 10,
+    label: Annotated[str | None, Form(max_length=255)] = None,
     explain: Annotated[
-        int | None, Query(description="a shape id: add per-vertex errors under its dictionary")
+        int | None,
+        Query(ge=1, le=MAX_ID, description="a shape id: add per-vertex errors under its dictionary"),
     ] = None,
 ) -> SearchResponse:
     """Database shapes ranked by the mean sparse reconstruction error of the query's descriptors (eq. 9)."""
     started = time.perf_counter()
     k = _check_top_k(services, top_k)
+    label = clean_text(label, "label")
     data = read_upload(file, services.settings.max_upload_bytes)
     fmt = detect_format(safe_filename(file.filename), data)
+    limits = MeshLimits(services.settings.max_vertices, services.settings.max_faces)
+    check_declared_sizes(data, fmt, limits)
     full = services.index.refresh()
     candidates = full.select(label=label or None)
     explain_dictionary = None
@@ -52,7 +60,7 @@ def search(
             raise NotFound(f"shape {explain} is not searchable (unknown, not ready, or other parameters)")
         explain_dictionary = full.dictionaries[position]
     result = services.pool.run(
-        compute.search_upload, data, fmt, services.params, candidates.dictionaries, explain_dictionary
+        compute.search_upload, data, fmt, services.params, candidates.dictionaries, explain_dictionary, limits
     )
     response = _respond(services, candidates, result, k, result["query"], started)
     if explain is not None:
@@ -60,17 +68,23 @@ def search(
     return response
 
 
-@router.get("/v1/shapes/{shape_id}/similar", response_model=SearchResponse, responses=_ERRORS)
+@router.get(
+    "/v1/shapes/{shape_id}/similar",
+    response_model=SearchResponse,
+    responses=_ERRORS,
+    dependencies=[SearchAccess],
+)
 def similar(
     services: ServicesDep,
     session: SessionDep,
-    shape_id: int,
-    top_k: Annotated[int, Query()] = 10,
-    label: str | None = None,
+    shape_id: ShapeId,
+    top_k: Annotated[int, Query(ge=1, description="at most SPARSESHAPE_TOP_K_MAX (default 100)")] = 10,
+    label: Annotated[str | None, Query(max_length=255)] = None,
 ) -> SearchResponse:
     """The same ranking, with the stored shape's own descriptors as the query (the shape itself excluded)."""
     started = time.perf_counter()
     k = _check_top_k(services, top_k)
+    label = clean_text(label, "label")
     shape = ShapeRepository(session).get(shape_id)
     if shape is None:
         raise NotFound(f"shape {shape_id} not found")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 from typing import Annotated, Any
+from urllib.parse import quote
 
 import numpy as np
 from fastapi import APIRouter, File, Form, Query, Response, UploadFile
@@ -11,18 +12,19 @@ from fastapi.responses import JSONResponse
 from sqlalchemy.exc import IntegrityError
 
 from app.api import compute
-from app.api.deps import ServicesDep, SessionDep, WriteAccess
+from app.api.deps import AUTH_ERRORS, ServicesDep, SessionDep, ShapeId, WriteAccess
 from app.api.schemas import ErrorBody, MeshBody, ShapePage, ShapeRecord
-from app.api.uploads import detect_format, parse_metadata, read_upload, safe_filename
+from app.api.uploads import clean_text, detect_format, parse_metadata, read_upload, safe_filename
 from app.errors import InvalidInput, NotFound, PayloadTooLarge
+from app.mesh_limits import MeshLimits, check_declared_sizes
 from app.store.blobs import sha256_hex
-from app.store.models import Shape
+from app.store.models import Shape, ShapeStatus
 from app.store.repositories import ShapeRepository
 
 log = logging.getLogger("sparseshape.api")
 router = APIRouter(prefix="/v1/shapes", tags=["shapes"])
 
-_ERRORS: dict[int | str, dict[str, Any]] = {404: {"model": ErrorBody}}
+_ERRORS: dict[int | str, dict[str, Any]] = {404: {"model": ErrorBody}, 422: {"model": ErrorBody}}
 _MEDIA_TYPES = {"glb": "model/gltf-binary", "gltf": "model/gltf+json", "stl": "model/stl", "obj": "model/obj"}
 
 
@@ -40,10 +42,14 @@ def _get_shape(session: SessionDep, shape_id: int) -> Shape:
     dependencies=[WriteAccess],
     responses={
         200: {"model": ShapeRecord, "description": "identical content already stored (duplicate: true)"},
-        401: {"model": ErrorBody},
-        413: {"model": ErrorBody},
-        415: {"model": ErrorBody},
-        422: {"model": ErrorBody},
+        **AUTH_ERRORS,
+        413: {"model": ErrorBody, "description": "file, body, vertices or faces over the limit"},
+        415: {
+            "model": ErrorBody,
+            "description": "unknown format, archive, or content contradicting the name",
+        },
+        422: {"model": ErrorBody, "description": "unreadable mesh, bad metadata or form fields"},
+        503: {"model": ErrorBody, "description": "the parsing pool is saturated"},
     },
 )
 def upload_shape(
@@ -56,10 +62,13 @@ def upload_shape(
 ) -> JSONResponse | ShapeRecord:
     """Store a mesh and queue it for description; ``200`` with ``duplicate: true`` if its content is known."""
     settings = services.settings
+    name, label = clean_text(name, "name"), clean_text(label, "label")
+    meta = parse_metadata(metadata, settings.max_metadata_bytes, settings.max_metadata_depth)
     data = read_upload(file, settings.max_upload_bytes)
     filename = safe_filename(file.filename)
     fmt = detect_format(filename, data)
-    meta = parse_metadata(metadata, settings.max_metadata_bytes)
+    limits = MeshLimits(settings.max_vertices, settings.max_faces)
+    check_declared_sizes(data, fmt, limits)  # before any parser allocates for what the header claims
     sha = sha256_hex(data)
 
     repo = ShapeRepository(session)
@@ -68,7 +77,7 @@ def upload_shape(
         return _duplicate(repo, existing)
     session.rollback()  # release SQLite's write lock while the mesh is parsed
 
-    sizes = services.pool.run(compute.validate_mesh, data, fmt)  # raises InvalidMeshError -> 422
+    sizes = services.pool.run(compute.validate_mesh, data, fmt, limits)  # InvalidMeshError -> 422
     key = services.blobs.put(data)  # durable before the row that names it
     try:
         shape, job = repo.create_with_job(
@@ -90,7 +99,10 @@ def upload_shape(
         if existing is None:
             raise
         return _duplicate(repo, existing)
-    log.info("shape %s queued (job %s, %s, %d bytes)", shape.id, job.id, fmt, len(data))
+    log.info(
+        "shape queued",
+        extra={"shape_id": shape.id, "job_id": job.id, "format": fmt, "size_bytes": len(data)},
+    )
     return ShapeRecord.of(shape, job_id=job.id)
 
 
@@ -100,21 +112,26 @@ def _duplicate(repo: ShapeRepository, shape: Shape) -> JSONResponse:
     return JSONResponse(record.model_dump(mode="json"), status_code=200)
 
 
-@router.get("", response_model=ShapePage)
+@router.get("", response_model=ShapePage, responses={422: {"model": ErrorBody}})
 def list_shapes(
     session: SessionDep,
-    label: str | None = None,
-    status: str | None = None,
-    sha256: Annotated[str | None, Query(description="content hash of the original file")] = None,
+    label: Annotated[str | None, Query(max_length=255)] = None,
+    status: Annotated[ShapeStatus | None, Query(description="queued | processing | ready | failed")] = None,
+    sha256: Annotated[
+        str | None, Query(description="content hash of the original file", pattern="^[0-9a-fA-F]{64}$")
+    ] = None,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
-    cursor: str | None = None,
+    cursor: Annotated[str | None, Query(max_length=20)] = None,
 ) -> ShapePage:
     """Shapes in id order; pass ``next_cursor`` back as ``cursor`` for the next page."""
+    label = clean_text(label, "label")
     after_id = None
     if cursor:
         try:
             after_id = int(cursor)
         except ValueError:
+            after_id = -1
+        if not 0 <= after_id < 2**31:
             raise InvalidInput(f"invalid cursor {cursor!r}") from None
     rows = ShapeRepository(session).page(
         label=label, status=status, sha256=sha256, limit=limit + 1, after_id=after_id
@@ -125,7 +142,7 @@ def list_shapes(
 
 
 @router.get("/{shape_id}", response_model=ShapeRecord, responses=_ERRORS)
-def get_shape(session: SessionDep, shape_id: int) -> ShapeRecord:
+def get_shape(session: SessionDep, shape_id: ShapeId) -> ShapeRecord:
     shape = _get_shape(session, shape_id)
     job = ShapeRepository(session).latest_job(shape_id)
     return ShapeRecord.of(shape, job_id=job.id if job else None)
@@ -135,9 +152,9 @@ def get_shape(session: SessionDep, shape_id: int) -> ShapeRecord:
     "/{shape_id}",
     status_code=204,
     dependencies=[WriteAccess],
-    responses={**_ERRORS, 401: {"model": ErrorBody}},
+    responses={**_ERRORS, **AUTH_ERRORS},
 )
-def delete_shape(services: ServicesDep, session: SessionDep, shape_id: int) -> Response:
+def delete_shape(services: ServicesDep, session: SessionDep, shape_id: ShapeId) -> Response:
     """Remove the shape's rows and blobs; it stops appearing in search results at once."""
     shape = _get_shape(session, shape_id)
     keys = ShapeRepository(session).delete(shape)
@@ -152,23 +169,32 @@ def delete_shape(services: ServicesDep, session: SessionDep, shape_id: int) -> R
 
 
 @router.get("/{shape_id}/file", responses={200: {"content": {"application/octet-stream": {}}}, **_ERRORS})
-def get_shape_file(services: ServicesDep, session: SessionDep, shape_id: int) -> Response:
+def get_shape_file(services: ServicesDep, session: SessionDep, shape_id: ShapeId) -> Response:
     """The original upload, byte for byte."""
     shape = _get_shape(session, shape_id)
     try:
         data = services.blobs.get(shape.file_key)
     except FileNotFoundError:
         raise NotFound(f"the file of shape {shape_id} is missing from the blob store") from None
-    quoted = shape.filename.replace('"', "")
     return Response(
         data,
         media_type=_MEDIA_TYPES.get(shape.format, "application/octet-stream"),
-        headers={"Content-Disposition": f'attachment; filename="{quoted}"'},
+        headers={"Content-Disposition": _content_disposition(shape.filename)},
     )
 
 
-@router.get("/{shape_id}/mesh", response_model=MeshBody, responses={**_ERRORS, 413: {"model": ErrorBody}})
-def get_shape_mesh(services: ServicesDep, session: SessionDep, shape_id: int) -> MeshBody:
+def _content_disposition(filename: str) -> str:
+    # an ASCII fallback plus RFC 5987's UTF-8 form: headers are latin-1, and a stored name may be anything
+    fallback = "".join(ch if 32 <= ord(ch) < 127 and ch not in '"\\;' else "_" for ch in filename)
+    return f"attachment; filename=\"{fallback}\"; filename*=UTF-8''{quote(filename, safe='')}"
+
+
+@router.get(
+    "/{shape_id}/mesh",
+    response_model=MeshBody,
+    responses={**_ERRORS, 413: {"model": ErrorBody}, 503: {"model": ErrorBody}},
+)
+def get_shape_mesh(services: ServicesDep, session: SessionDep, shape_id: ShapeId) -> MeshBody:
     """The cleaned mesh (largest component) for the 3D viewer."""
     shape = _get_shape(session, shape_id)
     limit = services.settings.mesh_view_max_faces
@@ -189,7 +215,7 @@ def get_shape_mesh(services: ServicesDep, session: SessionDep, shape_id: int) ->
 
 
 @router.get("/{shape_id}/thumbnail.png", responses={200: {"content": {"image/png": {}}}, **_ERRORS})
-def get_shape_thumbnail(services: ServicesDep, session: SessionDep, shape_id: int) -> Response:
+def get_shape_thumbnail(services: ServicesDep, session: SessionDep, shape_id: ShapeId) -> Response:
     shape = _get_shape(session, shape_id)
     if not shape.thumbnail_key or not services.blobs.exists(shape.thumbnail_key):
         raise NotFound(f"shape {shape_id} has no thumbnail yet")

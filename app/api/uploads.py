@@ -1,20 +1,33 @@
-"""Reading a multipart upload within the size limit and deciding its mesh format (415 when unknown)."""
+"""Upload validation at the boundary: size, file name, format (extension and content), metadata, text fields.
+
+Every rejection is an ``AppError`` (413, 415 or 422) whose message names the value and the limit.
+"""
 
 from __future__ import annotations
 
 import json
 import os
+import unicodedata
 from typing import Any
 
 from fastapi import UploadFile
 
 from app.errors import InvalidInput, PayloadTooLarge, UnsupportedFormat
+from app.mesh_limits import archive_kind, json_depth
 
 _CHUNK = 1 << 20
+# Formats a file announces by a signature at its start; a different extension is then a mistake or a trick.
+_SIGNED_FORMATS = frozenset({"glb", "ply", "off", "gltf"})
+_TEXT_FORMATS = frozenset({"off", "obj", "gltf"})
 
 
 def read_upload(file: UploadFile, max_bytes: int) -> bytes:
-    """The upload's bytes; ``PayloadTooLarge`` past ``max_bytes`` (checked first when the size is known)."""
+    """The upload's bytes; ``PayloadTooLarge`` past ``max_bytes``.
+
+    The request body itself is capped while it streams in (``app.main``: declared Content-Length first, then
+    Starlette's ``max_body_size`` on the bytes received, chunked bodies included), so at most ``max_bytes``
+    plus the multipart overhead is ever spooled; this checks the file part alone.
+    """
     if file.size is not None and file.size > max_bytes:
         raise PayloadTooLarge(f"the file is {file.size} bytes; the limit is {max_bytes}")
     parts: list[bytes] = []
@@ -25,41 +38,108 @@ def read_upload(file: UploadFile, max_bytes: int) -> bytes:
             raise PayloadTooLarge(f"the file is larger than the limit of {max_bytes} bytes")
         parts.append(chunk)
     data = b"".join(parts)
-    if not data:
+    if not data.strip():
         raise InvalidInput("the file is empty")
     return data
 
 
 def safe_filename(filename: str | None) -> str:
-    """The client's file name reduced to its last component (it is only ever stored, never used as a path)."""
-    name = os.path.basename((filename or "").replace("\\", "/")).strip()
-    name = "".join(ch for ch in name if ch.isprintable())[:255]
-    return name or "upload"
+    """The client's file name as a harmless label: last path component, printable, no leading dots, <= 255.
+
+    It is only ever stored and echoed (quoted) in Content-Disposition; blobs are named by their SHA-256, so no
+    path from a client reaches the filesystem.
+    """
+    name = unicodedata.normalize("NFC", (filename or "").replace("\\", "/"))
+    name = name.rsplit("/", 1)[-1]
+    name = "".join(ch for ch in name if ch.isprintable() and ch not in '"<>|*?:').strip()
+    name = name.lstrip(".").strip()
+    return name[:255] or "upload"
 
 
 def detect_format(filename: str, data: bytes) -> str:
-    """The mesh format from the extension, else the content; ``UnsupportedFormat`` when neither is known."""
+    """The mesh format from the extension and the content; ``UnsupportedFormat`` if unknown or at odds."""
     from sparseshape.mesh import SUPPORTED_FORMATS, sniff_format
 
+    archive = archive_kind(data)
+    if archive:
+        raise UnsupportedFormat(
+            f"the file is a {archive} archive; upload the mesh file itself ({', '.join(SUPPORTED_FORMATS)})"
+        )
     extension = os.path.splitext(filename)[1].lstrip(".").lower()
-    if extension in SUPPORTED_FORMATS:
-        return extension
     sniffed = sniff_format(data)
+    if extension in SUPPORTED_FORMATS:
+        if sniffed in _SIGNED_FORMATS and sniffed != extension:
+            raise UnsupportedFormat(
+                f"the content is {sniffed.upper()} but the file name says '.{extension}'; rename it or fix it"
+            )
+        if extension in _TEXT_FORMATS and b"\x00" in data[:4096]:
+            raise InvalidInput(f"the file is named '.{extension}' (a text format) but holds binary data")
+        return extension
     if sniffed in SUPPORTED_FORMATS:
         return sniffed
     shown = f"'.{extension}'" if extension else "(no extension, content not recognised)"
     raise UnsupportedFormat(f"unsupported mesh format {shown}; supported: {', '.join(SUPPORTED_FORMATS)}")
 
 
-def parse_metadata(text: str | None, max_bytes: int) -> dict[str, Any]:
+def _reject_constant(name: str) -> None:
+    raise InvalidInput(f"metadata may not contain {name} (not valid JSON)")
+
+
+def _finite_float(text: str) -> float:
+    value = float(text)
+    if value != value or value in (float("inf"), float("-inf")):
+        raise InvalidInput(f"metadata number {text[:40]} is out of range")
+    return value
+
+
+def parse_metadata(text: str | None, max_bytes: int, max_depth: int) -> dict[str, Any]:
+    """The metadata form field: a JSON object of at most ``max_bytes`` and ``max_depth`` levels, no NUL."""
     if text is None or not text.strip():
         return {}
-    if len(text.encode()) > max_bytes:
-        raise InvalidInput(f"metadata is larger than {max_bytes} bytes")
+    size = len(text.encode("utf-8", errors="surrogatepass"))
+    if size > max_bytes:
+        raise InvalidInput(f"metadata is {size} bytes; the limit is {max_bytes}")
+    depth = json_depth(text)  # before json.loads, whose recursion a deep enough text exhausts
+    if depth > max_depth:
+        raise InvalidInput(f"metadata is nested {depth} levels deep; the limit is {max_depth}")
     try:
-        value = json.loads(text)
+        value = json.loads(text, parse_constant=_reject_constant, parse_float=_finite_float)
     except json.JSONDecodeError as exc:
         raise InvalidInput(f"metadata is not valid JSON: {exc.msg} at position {exc.pos}") from None
+    except ValueError as exc:  # e.g. an integer beyond Python's 4300-digit conversion limit
+        raise InvalidInput(f"metadata is not acceptable JSON: {exc}") from None
     if not isinstance(value, dict):
         raise InvalidInput(f"metadata must be a JSON object, got {type(value).__name__}")
+    _check_strings(value)
+    return value
+
+
+def _check_strings(value: Any) -> None:
+    # PostgreSQL text cannot hold NUL, and a lone surrogate ("\ud800") cannot be encoded as UTF-8
+    stack = [value]
+    while stack:
+        item = stack.pop()
+        if isinstance(item, dict):
+            stack.extend(item.keys())
+            stack.extend(item.values())
+        elif isinstance(item, list):
+            stack.extend(item)
+        elif isinstance(item, str):
+            if "\x00" in item:
+                raise InvalidInput("metadata may not contain NUL characters")
+            try:
+                item.encode("utf-8")
+            except UnicodeEncodeError:
+                raise InvalidInput("metadata contains unpaired UTF-16 surrogates") from None
+
+
+def clean_text(value: str | None, field: str, max_length: int = 255) -> str | None:
+    """A short text field (name, label): no control characters or surrogates, at most ``max_length``."""
+    if value is None:
+        return None
+    if len(value) > max_length:
+        raise InvalidInput(f"{field} is {len(value)} characters; the limit is {max_length}")
+    bad = next((ch for ch in value if unicodedata.category(ch) in ("Cc", "Cs")), None)
+    if bad is not None:
+        raise InvalidInput(f"{field} contains the control character U+{ord(bad):04X}")
     return value

@@ -13,7 +13,7 @@ app = typer.Typer(
 
 # Each sub-module exposes register(app); server: serve/worker/migrate, client_cmds: ingest/search/status,
 # evaluate: offline evaluation.
-_COMMAND_MODULES = ("server", "client_cmds", "evaluate")
+_COMMAND_MODULES = ("server", "client_cmds", "evaluate", "admin")
 
 for _name in _COMMAND_MODULES:
     try:

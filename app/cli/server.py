@@ -65,7 +65,9 @@ def serve(
     from app.store.migrate import upgrade
 
     settings = _settings()
-    logging.basicConfig(level=settings.log_level, format="%(asctime)s %(levelname)s %(name)s %(message)s")
+    from app.logs import configure_logging
+
+    configure_logging(settings.log_level, settings.log_format)
     workers = settings.worker_concurrency if workers is None else workers
     upgrade(settings)
     typer.echo(
@@ -85,7 +87,10 @@ def serve(
     received: list[int] = []
     previous = {s: signal.signal(s, lambda signum, _frame: received.append(signum)) for s in _STOP_SIGNALS}
     try:
-        uvicorn.run(create_app(settings), host=host, port=port, log_level=settings.log_level.lower())
+        # log_config=None: uvicorn's lines go through our (JSON) handler instead of its own text config
+        uvicorn.run(
+            create_app(settings), host=host, port=port, log_level=settings.log_level.lower(), log_config=None
+        )
     finally:
         _stop(children)
         for signum, handler in previous.items():

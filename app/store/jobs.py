@@ -86,21 +86,26 @@ def renew_lease(session: Session, job: ClaimedJob, lease_s: float) -> bool:
     return result.rowcount == 1  # type: ignore[attr-defined]
 
 
-def finish_job(session: Session, job: ClaimedJob) -> bool:
+def finish_job(session: Session, job: ClaimedJob, duration_s: float | None = None) -> bool:
     """Mark the job done if still ours; the caller writes the results in the same transaction."""
     now = utcnow()
     result = session.execute(
         update(Job)
         .where(_owned(job))
         .values(
-            status=JobStatus.DONE, lease_owner=None, lease_expires_at=None, finished_at=now, updated_at=now
+            status=JobStatus.DONE,
+            lease_owner=None,
+            lease_expires_at=None,
+            finished_at=now,
+            updated_at=now,
+            duration_s=duration_s,
         )
         .execution_options(synchronize_session=False)
     )
     return result.rowcount == 1  # type: ignore[attr-defined]
 
 
-def fail_job(session: Session, job: ClaimedJob, reason: str) -> bool:
+def fail_job(session: Session, job: ClaimedJob, reason: str, duration_s: float | None = None) -> bool:
     """Permanent failure: the job and its shape become ``failed`` with ``reason``."""
     now = utcnow()
     result = session.execute(
@@ -113,6 +118,7 @@ def fail_job(session: Session, job: ClaimedJob, reason: str) -> bool:
             lease_expires_at=None,
             finished_at=now,
             updated_at=now,
+            duration_s=duration_s,
         )
         .execution_options(synchronize_session=False)
     )
@@ -163,6 +169,49 @@ def fail_exhausted(session: Session, max_attempts: int) -> int:
         if shape_id is not None:
             _set_shape(session, shape_id, ShapeStatus.FAILED, reason)
     return len(rows)
+
+
+def requeue_failed(session: Session, job_ids: list[int] | None = None) -> list[int]:
+    """Failed jobs (all, or those in ``job_ids``) back to ``queued``, attempts reset; returns their ids."""
+    now = utcnow()
+    statement = (
+        update(Job)
+        .where(Job.status == JobStatus.FAILED)
+        .values(
+            status=JobStatus.QUEUED,
+            attempts=0,
+            lease_owner=None,
+            lease_expires_at=None,
+            run_after=now,
+            finished_at=None,
+            duration_s=None,
+            updated_at=now,
+        )
+        .returning(Job.id, Job.shape_id)
+        .execution_options(synchronize_session=False)
+    )
+    if job_ids is not None:
+        statement = statement.where(Job.id.in_(job_ids))
+    rows = session.execute(statement).all()
+    for _, shape_id in rows:
+        if shape_id is not None:
+            _set_shape(session, shape_id, ShapeStatus.QUEUED, None)
+    return sorted(job_id for job_id, _ in rows)
+
+
+def enqueue_describe(session: Session, shape_id: int) -> Job | None:
+    """A new describe job for ``shape_id`` unless one is already queued or running (then None)."""
+    active = session.scalar(
+        select(Job.id)
+        .where(Job.shape_id == shape_id, Job.status.in_((JobStatus.QUEUED, JobStatus.RUNNING)))
+        .limit(1)
+    )
+    if active is not None:
+        return None
+    job = Job(kind="describe", shape_id=shape_id, status=JobStatus.QUEUED, run_after=utcnow())
+    session.add(job)
+    session.flush()
+    return job
 
 
 def _set_shape(session: Session, shape_id: int, status: str, error: str | None) -> None:

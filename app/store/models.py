@@ -121,3 +121,22 @@ class Job(Base):
     created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow, onupdate=utcnow)
     finished_at: Mapped[datetime | None] = mapped_column(DateTime)
+    duration_s: Mapped[float | None] = mapped_column(Float)  # run time of the attempt that finished it
+
+
+class ApiKey(Base):
+    """An API key, hashed at rest: ``sha256(salt || secret)``; the plaintext is shown once, at creation.
+
+    The key a client sends is ``ssk_<key_id>_<secret>``: ``key_id`` finds the row, the secret is compared
+    in constant time with the stored hash. Revoked rows are kept (403 instead of 401, and an audit trail).
+    """
+
+    __tablename__ = "api_keys"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    key_id: Mapped[str] = mapped_column(String(16), unique=True)
+    name: Mapped[str] = mapped_column(String(255))
+    salt: Mapped[str] = mapped_column(String(32))
+    secret_hash: Mapped[str] = mapped_column(String(64))
+    created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+    revoked_at: Mapped[datetime | None] = mapped_column(DateTime)

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from sparseshape import sparse
 from sparseshape.similarity import distance, reconstruction_errors, score_many
 from sparseshape.sparse import omp_errors
 
@@ -68,6 +69,16 @@ def test_score_many_equals_a_loop_of_distance(dtype, T):
     np.testing.assert_allclose(scores, [reconstruction_errors(D, X, T).mean() for D in Ds], rtol=1e-12)
     perm = rng.permutation(37)
     np.testing.assert_array_equal(score_many(Ds[perm], X, T), scores[perm])
+
+
+def test_score_many_threaded_path_gives_the_same_bytes(monkeypatch):
+    rng = np.random.default_rng(4)
+    Ds = unit_columns(rng, (50, 10, 12)).astype(np.float32)
+    X = positive_unit_rows(rng, 2000)
+    serial = score_many(Ds, X, 2)
+    monkeypatch.setattr(sparse, "SERIAL_BELOW", 0)
+    assert score_many(Ds, X, 2).tobytes() == serial.tobytes()
+    assert distance(Ds[7], X, 2) == serial[7]
 
 
 @pytest.mark.parametrize("gap", [0.0, 1e-12, 1e-6, 1e-3])

@@ -5,6 +5,7 @@ import itertools
 import numpy as np
 import pytest
 
+from sparseshape import sparse
 from sparseshape.sparse import DUPLICATE_COHERENCE, KSVDResult, ksvd, omp, omp_errors
 
 
@@ -194,6 +195,23 @@ def test_invalid_input_raises_value_error_naming_the_bad_value(dictionary, signa
     for call in (omp, omp_errors):
         with pytest.raises(ValueError, match=message):
             call(dictionary, signals, sparsity)
+
+
+def test_threaded_and_serial_kernels_give_the_same_bytes(monkeypatch):
+    """Small calls run on one thread (SERIAL_BELOW); forcing the threaded path must not change a bit."""
+    rng = np.random.default_rng(12)
+    D = unit_columns(rng, 10, 12)
+    X = np.vstack([positive_unit_rows(rng, 3000), np.zeros((5, 10))])
+    calls = {
+        "omp": lambda: omp(D, X, 3),
+        "omp_errors": lambda: omp_errors(D, X, 2),
+        "exact": lambda: omp_errors(D, X, 2, exact=True),
+        "ksvd": lambda: ksvd(X, max_iter=15, seed=3).dictionary,
+    }
+    serial = {name: call() for name, call in calls.items()}
+    monkeypatch.setattr(sparse, "SERIAL_BELOW", 0)
+    for name, call in calls.items():
+        assert call().tobytes() == serial[name].tobytes(), name
 
 
 # ----------------------------------------------------------------------------------------------------------

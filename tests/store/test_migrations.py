@@ -5,7 +5,7 @@ import sqlalchemy as sa
 from app.settings import Settings
 from app.store.migrate import current_revision, downgrade, head_revision, upgrade
 
-TABLES = {"shapes", "dictionaries", "jobs"}
+TABLES = {"shapes", "dictionaries", "jobs", "api_keys"}
 
 
 def _tables(url: str) -> set[str]:

@@ -1,0 +1,238 @@
+"""``sparseshape keys | requeue | doctor | reindex``: operator commands that work on the database directly."""
+
+from __future__ import annotations
+
+import json
+import time
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+console = Console()
+keys_app = typer.Typer(help="API keys (hashed in the database; writes need one once any exists).")
+
+
+def register(app: typer.Typer) -> None:
+    app.add_typer(keys_app, name="keys")
+    app.command("requeue")(requeue)
+    app.command("doctor")(doctor)
+    app.command("reindex")(reindex)
+
+
+def _services():  # type: ignore[no-untyped-def]
+    from app.settings import get_settings
+    from app.store.db import make_engine, session_factory
+
+    settings = get_settings()
+    engine = make_engine(settings)
+    return settings, engine, session_factory(engine, write=True)
+
+
+# ---- keys ------------------------------------------------------------------------------------------------
+
+
+@keys_app.command("create")
+def keys_create(name: Annotated[str, typer.Argument(help="who or what the key is for")]) -> None:
+    """Create a key and print it once (only its salted SHA-256 is stored)."""
+    from app.store.db import transaction
+    from app.store.keys import ApiKeyRepository
+
+    _, engine, writer = _services()
+    with transaction(writer) as session:
+        row, plaintext = ApiKeyRepository(session).create(name[:255])
+        key_id = row.key_id
+    engine.dispose()
+    console.print(f"created key [bold]{key_id}[/] ({name}); it is shown only now:")
+    typer.echo(plaintext)
+
+
+@keys_app.command("revoke")
+def keys_revoke(ident: Annotated[str, typer.Argument(help="the key id (from `keys list`), row id or key")]) -> None:
+    """Revoke a key: requests with it then get 403."""
+    from app.store.db import transaction
+    from app.store.keys import ApiKeyRepository
+
+    _, engine, writer = _services()
+    with transaction(writer) as session:
+        repo = ApiKeyRepository(session)
+        row = repo.find(ident)
+        if row is None:
+            engine.dispose()
+            console.print(f"[red]no key {ident!r}[/]")
+            raise typer.Exit(1)
+        repo.revoke(row)
+        key_id = row.key_id
+    engine.dispose()
+    console.print(f"revoked key [bold]{key_id}[/]")
+
+
+@keys_app.command("list")
+def keys_list() -> None:
+    """The keys: id, name, created, revoked (never the secret)."""
+    from app.store.keys import ApiKeyRepository
+
+    _, engine, writer = _services()
+    with writer() as session:
+        rows = [(r.id, r.key_id, r.name, r.created_at, r.revoked_at) for r in ApiKeyRepository(session).all()]
+    engine.dispose()
+    table = Table(show_edge=False, header_style="bold")
+    for column in ("id", "key id", "name", "created (UTC)", "revoked (UTC)"):
+        table.add_column(column)
+    for row_id, key_id, name, created, revoked in rows:
+        table.add_row(
+            str(row_id), key_id, name, f"{created:%Y-%m-%d %H:%M}", f"{revoked:%Y-%m-%d %H:%M}" if revoked else ""
+        )
+    console.print(table if rows else "no keys: writes are open unless SPARSESHAPE_API_KEYS is set")
+
+
+# ---- requeue ---------------------------------------------------------------------------------------------
+
+
+def requeue(
+    job_ids: Annotated[list[int] | None, typer.Argument(help="failed job ids (default: every failed job)")] = None,
+) -> None:
+    """Run failed jobs again (attempts reset; their shapes go back to queued)."""
+    from app.store.db import transaction
+    from app.store.jobs import requeue_failed
+
+    _, engine, writer = _services()
+    with transaction(writer) as session:
+        ids = requeue_failed(session, list(job_ids) if job_ids else None)
+    engine.dispose()
+    console.print(f"requeued {len(ids)} failed job(s)" + (f": {', '.join(map(str, ids))}" if ids else ""))
+
+
+# ---- doctor ----------------------------------------------------------------------------------------------
+
+
+def doctor(
+    repair: Annotated[bool, typer.Option("--repair", help="fix what was found (default: report only)")] = False,
+    grace_s: Annotated[
+        float, typer.Option(help="blobs/temp files younger than this are never orphans (uploads in flight)")
+    ] = 3600.0,
+    as_json: Annotated[bool, typer.Option("--json", help="print the report as JSON")] = False,
+) -> None:
+    """Check blob/row consistency: missing files or results, shapes without a job, orphan blobs."""
+    from app.store.blobs import BlobStore
+    from app.store.db import transaction
+    from app.store.doctor import delete_orphans, examine
+
+    settings, engine, writer = _services()
+    blobs = BlobStore(settings.data_dir)
+    with transaction(writer) as session:
+        report = examine(session, blobs, repair=repair, grace_s=grace_s)
+    deleted = 0
+    if repair and report.orphan_blobs:
+        with writer() as session:
+            deleted = delete_orphans(blobs, report, session)
+    engine.dispose()
+    if as_json:
+        typer.echo(json.dumps({**report.as_dict(), "orphan_blobs_deleted": deleted}))
+        raise typer.Exit(1 if report.problems and not repair else 0)
+    table = Table(show_edge=False, header_style="bold")
+    table.add_column("check")
+    table.add_column("found", justify="right")
+    table.add_column("repair")
+    actions = {
+        "missing_file": "non-ready shapes marked failed",
+        "missing_results": "describe job queued",
+        "no_job": "describe job queued",
+        "orphan_blobs": f"deleted ({deleted})",
+        "stale_temp": "deleted",
+    }
+    for name, action in actions.items():
+        found = len(getattr(report, name))
+        table.add_row(name, str(found), action if (repair and found) else "")
+    console.print(table)
+    if report.problems and not repair:
+        console.print("run [bold]sparseshape doctor --repair[/] to fix them")
+        raise typer.Exit(1)
+    console.print("[green]consistent[/]" if not report.problems else "[green]repaired[/]")
+
+
+# ---- reindex ---------------------------------------------------------------------------------------------
+
+
+def reindex(
+    preset: Annotated[str | None, typer.Option(help="target preset (default: SPARSESHAPE_PRESET)")] = None,
+    include_failed: Annotated[bool, typer.Option(help="also retry shapes that failed")] = False,
+    wait: Annotated[bool, typer.Option(help="wait for the workers and show progress")] = True,
+    timeout_s: Annotated[float, typer.Option(help="give up waiting after this long")] = 24 * 3600.0,
+) -> None:
+    """Queue describe jobs for shapes whose params_version differs from the target, and wait for them.
+
+    Resumable: a rerun skips shapes already at the target and waits on jobs already queued. The workers
+    describe with their own SPARSESHAPE_PRESET, which must be the target; the API serves only dictionaries of
+    its own params version.
+    """
+    from sqlalchemy import or_, select
+
+    from app.settings import _params
+    from app.store.db import transaction
+    from app.store.jobs import enqueue_describe
+    from app.store.models import Shape, ShapeStatus
+
+    settings, engine, writer = _services()
+    if preset is not None and preset != settings.preset:
+        console.print(
+            f"[yellow]target preset {preset!r} differs from SPARSESHAPE_PRESET={settings.preset!r}: "
+            "the workers must run with the target preset[/]"
+        )
+    try:
+        target = _params(preset or settings.preset, settings.ksvd_max_iter).version
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--preset") from None
+    statuses = [ShapeStatus.READY, ShapeStatus.QUEUED, ShapeStatus.PROCESSING]
+    if include_failed:
+        statuses.append(ShapeStatus.FAILED)
+    stale = or_(Shape.params_version.is_(None), Shape.params_version != target)
+    with transaction(writer) as session:
+        ids = list(session.scalars(select(Shape.id).where(stale, Shape.status.in_(statuses)).order_by(Shape.id)))
+        queued = sum(enqueue_describe(session, shape_id) is not None for shape_id in ids)
+    console.print(
+        f"target params_version {target}: {len(ids)} shape(s) to re-describe, {queued} job(s) queued now, "
+        f"{len(ids) - queued} already pending"
+    )
+    if not wait or not ids:
+        engine.dispose()
+        return
+    done = _wait_reindex(writer, ids, target, timeout_s)
+    engine.dispose()
+    if done < len(ids):
+        raise typer.Exit(1)
+
+
+def _wait_reindex(writer, ids: list[int], target: str, timeout_s: float) -> int:  # type: ignore[no-untyped-def]
+    from sqlalchemy import select
+
+    from app.store.models import Shape, ShapeStatus
+
+    deadline = time.monotonic() + timeout_s
+    columns = [
+        TextColumn("re-describing"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TextColumn("{task.fields[note]}"),
+    ]
+    with Progress(*columns, console=console) as progress:
+        task = progress.add_task("reindex", total=len(ids), note="")
+        while True:
+            with writer() as session:
+                rows = session.execute(select(Shape.status, Shape.params_version).where(Shape.id.in_(ids))).all()
+            ready = sum(1 for status, version in rows if status == ShapeStatus.READY and version == target)
+            failed = sum(1 for status, _ in rows if status == ShapeStatus.FAILED)
+            other = sum(1 for status, version in rows if status == ShapeStatus.READY and version != target)
+            gone = len(ids) - len(rows)
+            note = f"{failed} failed" + (f", {other} described with another preset" if other else "")
+            progress.update(task, completed=ready + failed + gone, note=note)
+            if ready + failed + gone >= len(ids) or other or time.monotonic() > deadline:
+                break
+            time.sleep(1.0)
+    if other:
+        console.print(f"[red]{other} shape(s) came back with another params_version: check the workers' preset[/]")
+    console.print(f"reindex: {ready} ready at {target}, {failed} failed, {gone} deleted meanwhile")
+    return ready + failed + gone if not other else ready
