@@ -45,8 +45,9 @@ class Params:
     max_iter : int
         K-SVD iterations (paper: 1000).
     tolerance : float
-        K-SVD stops early when the mean training error improves by less than this, relatively (see
-        `sparseshape.sparse.ksvd`).
+        K-SVD stops early when the mean training error improves by less than this, relatively, for a few
+        iterations in a row (see `sparseshape.sparse.ksvd`). The paper runs a fixed 1000 iterations, so the
+        default is 0 (never stop early): with 1e-6, K-SVD stopped after about 50 iterations.
     seed : int
         Seed of K-SVD's initial atoms.
     laplacian : {"robust", "cotangent"}
@@ -65,7 +66,7 @@ class Params:
     n_atoms: int = 12
     sparsity: int = 2
     max_iter: int = 1000
-    tolerance: float = 1e-6
+    tolerance: float = 0.0
     seed: int = 0
     laplacian: str = "robust"
     coding: str = "greedy"

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import multiprocessing
+import os
 import threading
 import time
 from concurrent.futures.process import BrokenProcessPool
@@ -23,6 +24,16 @@ def _init_child() -> None:
     pin_environment()
     pin_loaded_libraries()
     harden_decoders()
+    threading.Thread(target=_exit_with_parent, args=(os.getppid(),), name="parent-watch", daemon=True).start()
+
+
+def _exit_with_parent(parent: int) -> None:
+    # A SIGKILLed API cannot shut its pool down, and an idle child blocks on its call queue forever: without
+    # this, every hard restart of the API would leave its query processes (hundreds of MB each) behind.
+    while True:
+        time.sleep(1.0)
+        if os.getppid() != parent:
+            os._exit(0)
 
 
 def _warm_up() -> bool:
