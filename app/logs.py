@@ -31,13 +31,16 @@ class JsonFormatter(logging.Formatter):
             "logger": record.name,
             "message": record.getMessage(),
         }
-        rid, jid = request_id.get(), job_id.get()
+        rid = getattr(record, "ctx_request_id", None) or request_id.get()
+        jid = getattr(record, "ctx_job_id", None) or job_id.get()
         if rid is not None:
             entry["request_id"] = rid
         if jid is not None:
             entry["job_id"] = jid
         for name, value in vars(record).items():
-            if name not in _STANDARD and name not in entry and name.lower() not in _SECRET_FIELDS:
+            if name in _STANDARD or name.startswith("ctx_") or name.lower() in _SECRET_FIELDS:
+                continue
+            if name not in entry or value is not None:  # an explicit ``extra`` beats the context
                 entry[name] = value
         if record.exc_info:
             entry["exc"] = "".join(traceback.format_exception(*record.exc_info)).rstrip()
@@ -56,6 +59,15 @@ class _TextFormatter(logging.Formatter):
 
 
 _MARK = "_sparseshape_handler"
+_base_factory = logging.getLogRecordFactory()
+
+
+def _record_with_context(*args: Any, **kwargs: Any) -> logging.LogRecord:
+    # stamped when the record is made, in the request's/job's context (a handler may format it later)
+    record = _base_factory(*args, **kwargs)
+    record.ctx_request_id = request_id.get()
+    record.ctx_job_id = job_id.get()
+    return record
 
 
 def configure_logging(level: str = "INFO", fmt: str = "json") -> None:
@@ -63,6 +75,7 @@ def configure_logging(level: str = "INFO", fmt: str = "json") -> None:
 
     uvicorn's own loggers propagate to it, so their lines are JSON too.
     """
+    logging.setLogRecordFactory(_record_with_context)
     root = logging.getLogger()
     for handler in list(root.handlers):
         if getattr(handler, _MARK, False):

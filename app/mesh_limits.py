@@ -287,8 +287,8 @@ def _check_gltf_document(document: dict[str, Any], limits: MeshLimits, *, glb_bi
         if not isinstance(accessor, dict):
             raise InvalidInput(f"glTF accessor {i} is not an object")
         count = _int(accessor.get("count", 0), f"accessors[{i}].count")
-        size = _COMPONENT_BYTES.get(accessor.get("componentType"), 4)
-        size *= _TYPE_COMPONENTS.get(accessor.get("type"), 1)
+        size = _COMPONENT_BYTES.get(accessor.get("componentType") or 0, 4)
+        size *= _TYPE_COMPONENTS.get(str(accessor.get("type")), 1)
         view = accessor.get("bufferView")
         if view is not None:
             view = _int(view, f"accessors[{i}].bufferView")

@@ -154,7 +154,7 @@ def wait_drained(base_url: str, timeout_s: float) -> float | None:
     return None
 
 
-def report(result: LoadResult, stored: int, statuses: dict[str, int], drained_s: float | None) -> str:
+def report(result: LoadResult, stored: int, statuses: dict[str, int], drained_s: float | None = -1.0) -> str:
     lines = [
         f"{result.clients} clients x {result.duration_s:.0f} s",
         f"{'kind':<8} {'requests':>9} {'errors':>7} {'p50 ms':>9} {'p99 ms':>9}",
@@ -170,7 +170,8 @@ def report(result: LoadResult, stored: int, statuses: dict[str, int], drained_s:
         f"{result.percentile(result.health_ms, 50):>9.1f} {result.percentile(result.health_ms, 99):>9.1f}"
     )
     lines.append(f"uploads accepted: {len(result.uploaded_ids)}; shapes stored: {stored} {statuses}")
-    lines.append(f"queue drained {drained_s:.1f} s after the load" if drained_s is not None else "queue not drained")
+    if drained_s is None or drained_s >= 0:
+        lines.append(f"queue drained {drained_s:.1f} s after the load" if drained_s is not None else "not drained")
     lines.extend(f"error: {sample}" for sample in result.error_samples)
     return "\n".join(lines)
 
@@ -267,10 +268,12 @@ def main(argv: list[str] | None = None) -> int:
         result = run_load(base, clients=args.clients, duration_s=args.duration)
         accepted = len(result.uploaded_ids)
         stored, statuses = stored_count(base)
+        print(report(result, stored, statuses), flush=True)
         drained = wait_drained(base, args.drain_timeout)
         _, final = stored_count(base)
-        print(report(result, stored, statuses, drained))
-        print(f"after draining: {final}")
+        print(
+            f"queue drained {drained:.1f} s after the load: {final}" if drained is not None else f"not drained: {final}"
+        )
         return 1 if result.total_errors or accepted != stored else 0
     finally:
         for process in (workers, api):

@@ -13,6 +13,7 @@ from sparseshape.capping import cap_holes
 from sparseshape.descriptors import ihks
 from sparseshape.errors import InvalidMeshError
 from sparseshape.mesh import Mesh, grow_mask
+from sparseshape.sampling import farthest_point_subset
 from sparseshape.spectrum import LAPLACIAN_KINDS, eigenpairs, laplacian
 
 # Bump when the code's meaning of a parameter set changes, so stored results are recomputed.
@@ -177,8 +178,17 @@ def describe(mesh: Mesh, params: Params | None = None) -> ShapeDescription:
     )
 
 
-def describe_query(mesh: Mesh, params: Params | None = None) -> ShapeDescription:
-    """I-HKS descriptors only (what a query needs); ``dictionary`` is None."""
+def describe_query(
+    mesh: Mesh, params: Params | None = None, *, max_descriptors: int | None = None
+) -> ShapeDescription:
+    """I-HKS descriptors only (what a query needs); ``dictionary`` is None.
+
+    ``max_descriptors`` (default None: all) keeps at most that many descriptors, a deterministic, spatially even
+    subset of the usable vertices (:func:`sparseshape.sampling.farthest_point_subset`), to bound the scoring time
+    of very large queries. It is a property of the query, not of the method: not a `Params` field, so it never
+    changes ``params_version`` (stored shapes stay valid). Never fewer than ``params.n_atoms``; the spectrum is
+    still computed on the whole mesh.
+    """
     params = params or Params()
     if mesh.n_vertices < MIN_VERTICES:
         raise InvalidMeshError(
@@ -205,6 +215,10 @@ def describe_query(mesh: Mesh, params: Params | None = None) -> ShapeDescription
     excluded = grow_mask(mesh.faces, mesh.boundary_vertices, rings=params.boundary_rings)
     kept_vertices = np.flatnonzero(~excluded)
     timings["descriptors"] = time.perf_counter() - started
+    if max_descriptors is not None and kept_vertices.size >= params.n_atoms:
+        started = time.perf_counter()
+        kept_vertices = farthest_point_subset(mesh.vertices, kept_vertices, max(max_descriptors, params.n_atoms))
+        timings["sampling"] = time.perf_counter() - started
     if kept_vertices.size < params.n_atoms:
         raise InvalidMeshError(
             f"only {kept_vertices.size} of {mesh.n_vertices} vertices are away from the boundary; "

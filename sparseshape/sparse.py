@@ -811,6 +811,49 @@ def _pick_distinct(Xn, order, atoms, n_taken):  # pragma: no cover - compiled
     return n_taken
 
 
+@njit(cache=True, error_model="numpy")
+def _replacement_candidates(X, norms2, R, atoms):  # pragma: no cover - compiled
+    """Signals that may replace an atom: squared residual above 1e-10 of their energy.
+
+    ``atoms`` (P, d) are the atoms placed so far, one per row. Returns the candidates' indices (ascending),
+    squared residuals, and the largest |cosine| between each candidate and the ``atoms`` (0 when P = 0).
+    """
+    n, d = X.shape
+    idx = np.empty(n, dtype=np.int64)
+    score = np.empty(n)
+    coherence = np.empty(n)
+    m = 0
+    for i in range(n):
+        r2 = 0.0
+        for t in range(d):
+            r2 += R[i, t] * R[i, t]
+        if not r2 > 1e-10 * norms2[i]:
+            continue
+        best = 0.0
+        for p in range(atoms.shape[0]):
+            acc = 0.0
+            for t in range(d):
+                acc += X[i, t] * atoms[p, t]
+            best = max(best, abs(acc))
+        idx[m] = i
+        score[m] = r2
+        coherence[m] = best / np.sqrt(norms2[i])
+        m += 1
+    return idx[:m], score[:m], coherence[:m]
+
+
+@njit(cache=True, error_model="numpy")
+def _raise_coherence(X, norms2, idx, atom, coherence):  # pragma: no cover - compiled
+    """coherence[j] = max(coherence[j], |cos(X[idx[j]], atom)|) for a newly placed unit ``atom``."""
+    d = X.shape[1]
+    for j in range(idx.size):
+        i = idx[j]
+        acc = 0.0
+        for t in range(d):
+            acc += X[i, t] * atom[t]
+        coherence[j] = max(coherence[j], abs(acc) / np.sqrt(norms2[i]))
+
+
 def _random_unit_vectors(rng: np.random.Generator, count: int, d: int) -> np.ndarray:
     V = rng.standard_normal((count, d))
     norms = np.linalg.norm(V, axis=1, keepdims=True)
@@ -848,34 +891,35 @@ def _replace_atoms(
     unit vector from ``rng`` and an unused atom is left as it is. Signals using a replaced atom lose that
     coefficient, and their residual grows accordingly.
     """
-    residual2 = np.einsum("ij,ij->i", R, R)
-    order = np.argsort(-residual2, kind="stable")
-    order = order[residual2[order] > 1e-10 * norms2[order]]
-    candidates = X[order] / np.sqrt(norms2[order])[:, None]
-    available = np.ones(len(order), dtype=bool)
-    placed = ~replace
+    # This runs in every iteration that flags an atom (with the paper's fixed 1000 iterations often every one:
+    # an unused atom that nothing can replace), so the candidate filter is one compiled O(n d K) pass; the
+    # pick is an argmax over the mask (the lowest index among equal residuals, as a stable sort would give).
+    bad, score, coherence = _replacement_candidates(X, norms2, R, np.ascontiguousarray(D[:, ~replace].T))
+    available = np.ones(bad.size, dtype=bool)
+    used = coef != 0.0
     n_changed = 0
     for k in np.flatnonzero(replace):
-        users = (support == k) & (coef != 0.0)
-        ok = available.copy()
-        if placed.any() and ok.any():
-            ok &= np.abs(candidates @ D[:, placed]).max(axis=1) <= DUPLICATE_COHERENCE
+        ok = available & (coherence <= DUPLICATE_COHERENCE)
+        users = (support == k) & used
         if ok.any():
-            pick = int(np.argmax(ok))
+            pick = int(np.argmax(np.where(ok, score, -1.0)))
             available[pick] = False
-            new_atom = candidates[pick]
+            new_atom = X[bad[pick]] / np.sqrt(norms2[bad[pick]])
         elif users.any():
             new_atom = _random_unit_vectors(rng, 1, D.shape[0])[0]
         else:
-            placed[k] = True
             continue
         rows, slots = np.nonzero(users)
         R[rows] += coef[rows, slots][:, None] * D[:, k][None, :]
         coef[rows, slots] = 0.0
         support[rows, slots] = -1
+        used[rows, slots] = False
         D[:, k] = new_atom
-        placed[k] = True
         n_changed += 1
+        # coherence only grows and availability only shrinks: once no candidate is ok, none will be, and the
+        # atoms placed after that need not enter the coherence
+        if ok.any():
+            _raise_coherence(X, norms2, bad, D[:, k].copy(), coherence)
     return n_changed
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import faulthandler
 import importlib
 import logging
 import multiprocessing
@@ -223,6 +224,7 @@ def worker_process() -> None:
     from workers.threads import pin_environment, pin_loaded_libraries
 
     pin_environment()
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1 <pid>`: dump every thread's stack
     settings = get_settings()
     _configure_logging(settings)
     import trimesh  # noqa: F401  (loaded once at start, not inside the first job)

@@ -11,6 +11,7 @@ from fastapi import APIRouter, Request, Response
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Histogram, generate_latest
 from prometheus_client.core import GaugeMetricFamily, HistogramMetricFamily
 from prometheus_client.registry import Collector
+from prometheus_client.utils import floatToGoString
 from sqlalchemy import case, func, select
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -55,8 +56,8 @@ class _StoreCollector(Collector):
             shape_counts = dict(
                 connection.execute(select(Shape.status, func.count()).group_by(Shape.status)).all()
             )
-            for status in ("queued", "processing", "ready", "failed"):
-                shapes.add_metric([status], shape_counts.get(status, 0))
+            for shape_status in ("queued", "processing", "ready", "failed"):
+                shapes.add_metric([shape_status], shape_counts.get(shape_status, 0))
             first = connection.execute(
                 select(func.min(Job.created_at)).where(Job.status == JobStatus.QUEUED)
             ).scalar()
@@ -73,7 +74,7 @@ def _job_durations(connection) -> HistogramMetricFamily:  # type: ignore[no-unty
         select(func.count(), func.coalesce(func.sum(Job.duration_s), 0.0), *columns).where(finished)
     ).one()
     total, seconds = int(row[0]), float(row[1])
-    buckets = [(str(bound), int(value or 0)) for bound, value in zip(JOB_BUCKETS, row[2:], strict=True)]
+    buckets = [(floatToGoString(bound), int(value or 0)) for bound, value in zip(JOB_BUCKETS, row[2:], strict=True)]
     family = HistogramMetricFamily("sparseshape_job_duration_seconds", "Run time of finished jobs")
     family.add_metric([], buckets + [("+Inf", total)], seconds)
     return family

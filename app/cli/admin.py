@@ -11,7 +11,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-console = Console()
+console = Console(soft_wrap=True)
 keys_app = typer.Typer(help="API keys (hashed in the database; writes need one once any exists).")
 
 
@@ -191,7 +191,11 @@ def reindex(
     stale = or_(Shape.params_version.is_(None), Shape.params_version != target)
     with transaction(writer) as session:
         ids = list(session.scalars(select(Shape.id).where(stale, Shape.status.in_(statuses)).order_by(Shape.id)))
-        queued = sum(enqueue_describe(session, shape_id) is not None for shape_id in ids)
+        jobs, queued = [], 0
+        for shape_id in ids:
+            job = enqueue_describe(session, shape_id)
+            queued += job is not None
+            jobs.append(job.id if job is not None else _active_job(session, shape_id))
     console.print(
         f"target params_version {target}: {len(ids)} shape(s) to re-describe, {queued} job(s) queued now, "
         f"{len(ids) - queued} already pending"
@@ -199,16 +203,27 @@ def reindex(
     if not wait or not ids:
         engine.dispose()
         return
-    done = _wait_reindex(writer, ids, target, timeout_s)
+    ok = _wait_reindex(writer, [j for j in jobs if j is not None], ids, target, timeout_s)
     engine.dispose()
-    if done < len(ids):
+    if not ok:
         raise typer.Exit(1)
 
 
-def _wait_reindex(writer, ids: list[int], target: str, timeout_s: float) -> int:  # type: ignore[no-untyped-def]
+def _active_job(session, shape_id: int) -> int | None:  # type: ignore[no-untyped-def]
     from sqlalchemy import select
 
-    from app.store.models import Shape, ShapeStatus
+    from app.store.models import Job, JobStatus
+
+    return session.scalar(
+        select(Job.id).where(Job.shape_id == shape_id, Job.status.in_((JobStatus.QUEUED, JobStatus.RUNNING)))
+    )
+
+
+def _wait_reindex(writer, jobs: list[int], ids: list[int], target: str, timeout_s: float) -> bool:  # type: ignore[no-untyped-def]
+    """Follow the describe jobs with a progress bar; then check every shape is at ``target``."""
+    from sqlalchemy import select
+
+    from app.store.models import Job, JobStatus, Shape, ShapeStatus
 
     deadline = time.monotonic() + timeout_s
     columns = [
@@ -219,20 +234,27 @@ def _wait_reindex(writer, ids: list[int], target: str, timeout_s: float) -> int:
         TextColumn("{task.fields[note]}"),
     ]
     with Progress(*columns, console=console) as progress:
-        task = progress.add_task("reindex", total=len(ids), note="")
+        task = progress.add_task("reindex", total=len(jobs), note="")
         while True:
             with writer() as session:
-                rows = session.execute(select(Shape.status, Shape.params_version).where(Shape.id.in_(ids))).all()
-            ready = sum(1 for status, version in rows if status == ShapeStatus.READY and version == target)
-            failed = sum(1 for status, _ in rows if status == ShapeStatus.FAILED)
-            other = sum(1 for status, version in rows if status == ShapeStatus.READY and version != target)
-            gone = len(ids) - len(rows)
-            note = f"{failed} failed" + (f", {other} described with another preset" if other else "")
-            progress.update(task, completed=ready + failed + gone, note=note)
-            if ready + failed + gone >= len(ids) or other or time.monotonic() > deadline:
+                states = list(session.scalars(select(Job.status).where(Job.id.in_(jobs))))
+            finished = sum(1 for status in states if status in (JobStatus.DONE, JobStatus.FAILED))
+            failed = sum(1 for status in states if status == JobStatus.FAILED)
+            gone = len(jobs) - len(states)  # deleted with their shape
+            progress.update(task, completed=finished + gone, note=f"{failed} failed" if failed else "")
+            if finished + gone >= len(jobs) or time.monotonic() > deadline:
                 break
-            time.sleep(1.0)
+            time.sleep(0.5)
+    with writer() as session:
+        rows = session.execute(select(Shape.status, Shape.params_version).where(Shape.id.in_(ids))).all()
+    ready = sum(1 for status, version in rows if status == ShapeStatus.READY and version == target)
+    failed_shapes = sum(1 for status, _ in rows if status == ShapeStatus.FAILED)
+    other = sum(1 for status, version in rows if status == ShapeStatus.READY and version != target)
+    pending = len(rows) - ready - failed_shapes - other
+    console.print(
+        f"reindex: {ready} ready at {target}, {failed_shapes} failed, {len(ids) - len(rows)} deleted meanwhile"
+        + (f", {pending} still pending (rerun to keep waiting)" if pending else "")
+    )
     if other:
-        console.print(f"[red]{other} shape(s) came back with another params_version: check the workers' preset[/]")
-    console.print(f"reindex: {ready} ready at {target}, {failed} failed, {gone} deleted meanwhile")
-    return ready + failed + gone if not other else ready
+        console.print(f"[red]{other} shape(s) are at another params_version: do the workers run this preset?[/]")
+    return not other and not pending

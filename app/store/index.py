@@ -32,7 +32,11 @@ class IndexSnapshot:
         return int(self.ids.shape[0])
 
     def select(self, label: str | None = None, exclude_id: int | None = None) -> IndexSnapshot:
-        """The entries matching ``label`` (all when None), without ``exclude_id``; boolean mask, one copy."""
+        """The entries matching ``label`` (all when None), without ``exclude_id``.
+
+        The whole snapshot itself when nothing is filtered out; otherwise one copy of the matching rows only
+        (480 bytes per shape with d = 10, K = 12), which is what the scoring kernel needs contiguously.
+        """
         mask = np.ones(self.size, dtype=bool)
         if label is not None:
             mask &= self.labels == label
@@ -72,7 +76,7 @@ def top_k(distances: np.ndarray, ids: np.ndarray, k: int) -> np.ndarray:
     if n == 0 or k <= 0:
         return np.zeros(0, dtype=np.int64)
     if k < n:
-        kth = np.partition(distances, k - 1)[k - 1]
+        kth = distances[np.argpartition(distances, k - 1)[k - 1]]  # O(n), no full sort
         # every entry tied with the k-th value is a candidate, so the id tie-break is exact
         candidates = np.flatnonzero(distances <= kth)
     else:

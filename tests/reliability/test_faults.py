@@ -21,7 +21,8 @@ from sqlalchemy import func, select
 
 from app.store.db import make_engine
 from app.store.models import Dictionary, Job, Shape
-from tests.conftest import ROOT, SHAPE_CLASSES, mesh_bytes, settings_env, start_service
+from bench.soak import soak_mesh
+from tests.conftest import ROOT, settings_env, start_service
 from tests.reliability.checks import assert_consistent, assert_up, wait_terminal
 
 FULL = os.environ.get("SPARSESHAPE_RELIABILITY_FULL") == "1"
@@ -29,13 +30,15 @@ RUNNER = "tests.reliability.runner:recorded_describe"
 
 
 def distinct_meshes(count: int, offset: int = 100) -> list[bytes]:
-    """``count`` distinct small meshes (noisy variants of the procedural classes)."""
-    return [mesh_bytes(SHAPE_CLASSES[i % 3], offset + i) for i in range(count)]
+    """``count`` distinct small meshes (162/384 vertices: seeded bumps on a sphere or a torus)."""
+    return [soak_mesh(offset, i) for i in range(count)]
 
 
-def _running_owners(engine) -> list[str]:
+def _running_jobs(engine) -> list[tuple[int, str]]:
     with engine.connect() as connection:
-        return list(connection.execute(select(Job.lease_owner).where(Job.status == "running")).scalars())
+        return [
+            tuple(row) for row in connection.execute(select(Job.id, Job.lease_owner).where(Job.status == "running"))
+        ]
 
 
 def _recorded_worker(service, record, sleep_s: float = 0.4) -> subprocess.Popen:
@@ -66,17 +69,20 @@ def test_sigkill_workers_mid_job_every_upload_ends_ready_once(backend, make_sett
             assert response.status_code == 202, response.text
             ids.append(response.json()["id"])
         live = [worker(), worker()]
-        killed = 0
+        killed, killed_jobs = 0, set()
         deadline = time.monotonic() + (600 if FULL else 240)
         while killed < kills and time.monotonic() < deadline:
-            owners = _running_owners(engine)
-            victim = next((p for p in live if any(f":{p.pid}:" in (o or "") for o in owners)), None)
-            if victim is None:
+            # a worker holding the lease of a running job not killed before: spreads the kills over jobs
+            running = [(j, o) for j, o in _running_jobs(engine) if j not in killed_jobs]
+            target = next(((j, p) for j, o in running for p in live if f":{p.pid}:" in (o or "")), None)
+            if target is None:
                 time.sleep(0.05)
                 continue
+            job_id, victim = target
             victim.send_signal(signal.SIGKILL)  # mid-job: it holds a running job's lease
             victim.wait(timeout=10)
             killed += 1
+            killed_jobs.add(job_id)
             live.remove(victim)
             live.append(worker())
         assert killed == kills, f"only {killed} kills landed mid-job"

@@ -1,0 +1,182 @@
+"""Operator tools and observability: `sparseshape requeue | doctor | reindex`, JSON logs with request and
+job ids, X-Request-ID, and /metrics (latency histogram, queue depth, job durations, index size)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy import select, update
+from sqlalchemy.orm import Session
+
+from app.logs import JsonFormatter, _record_with_context, job_id
+from app.main import create_app
+from app.store.blobs import BlobStore
+from app.store.db import make_engine, session_factory, transaction
+from app.store.doctor import examine
+from app.store.jobs import claim_job, fail_job, finish_job, requeue_failed
+from app.store.models import Job, Shape
+from app.store.repositories import ShapeRepository
+from tests.conftest import ROOT, mesh_bytes, settings_env
+
+SPARSESHAPE = str(Path(sys.executable).parent / "sparseshape")
+
+
+def _shape(session, blobs, data: bytes, **fields):
+    key = blobs.put(data)
+    shape, job = ShapeRepository(session).create_with_job(
+        name="s", sha256=key, filename="s.off", format="off", size_bytes=len(data), file_key=key, metadata_={}
+    )
+    for name, value in fields.items():
+        setattr(shape, name, value)
+    session.flush()
+    return shape, job
+
+
+def _cli(settings, *args, check=True):
+    done = subprocess.run(
+        [SPARSESHAPE, *args], env=settings_env(settings), cwd=ROOT, capture_output=True, text=True, timeout=300
+    )
+    if check:
+        assert done.returncode == 0, done.stdout + done.stderr
+    return done
+
+
+@pytest.mark.parametrize("backend", ["sqlite"])
+def test_requeue_resets_failed_jobs(make_settings, backend):
+    settings = make_settings(backend)
+    engine = make_engine(settings)
+    writer = session_factory(engine, write=True)
+    blobs = BlobStore(settings.data_dir)
+    with transaction(writer) as session:
+        shape, _ = _shape(session, blobs, mesh_bytes("torus", 50))
+    with transaction(writer) as session:
+        claimed = claim_job(session, "test", 10, 3)
+        fail_job(session, claimed, "boom")
+    with transaction(writer) as session:
+        assert requeue_failed(session) == [claimed.id]
+    with Session(engine) as session:
+        job, stored = session.get(Job, claimed.id), session.get(Shape, shape.id)
+        assert (job.status, job.attempts, stored.status, stored.error) == ("queued", 0, "queued", None)
+    # and through the CLI
+    with transaction(writer) as session:
+        fail_job(session, claim_job(session, "test", 10, 3), "boom again")
+    assert "requeued 1 failed job" in _cli(settings, "requeue").stdout
+    engine.dispose()
+
+
+@pytest.mark.parametrize("backend", ["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
+def test_doctor_reports_and_repairs_orphans(make_settings, backend):
+    settings = make_settings(backend)
+    engine = make_engine(settings)
+    writer = session_factory(engine, write=True)
+    blobs = BlobStore(settings.data_dir)
+    with transaction(writer) as session:
+        lost, _ = _shape(session, blobs, mesh_bytes("torus", 51))
+        jobless, jobless_job = _shape(session, blobs, mesh_bytes("torus", 52))
+        hollow, hollow_job = _shape(
+            session, blobs, mesh_bytes("torus", 53), status="ready", params_version="v", descriptors_key="a" * 64
+        )
+        session.delete(jobless_job)
+        session.execute(update(Job).where(Job.id == hollow_job.id).values(status="done"))
+        lost_key, lost_id, jobless_id, hollow_id = lost.file_key, lost.id, jobless.id, hollow.id
+    blobs.delete(lost_key)
+    orphan = blobs.put(b"nobody names me")
+    old = time.time() - 7200
+    os.utime(blobs.path(orphan), (old, old))
+    temp = blobs.path(orphan).parent / ".tmp-crashed"
+    temp.write_bytes(b"half")
+    os.utime(temp, (old, old))
+
+    report = _cli(settings, "doctor", "--json", check=False)
+    assert report.returncode == 1
+    found = json.loads(report.stdout)
+    assert found["missing_file"] == [lost_id] and found["no_job"] == [jobless_id]
+    assert found["missing_results"] == [hollow_id] and found["orphan_blobs"] == 1 and found["stale_temp"] == 1
+
+    repaired = json.loads(_cli(settings, "doctor", "--repair", "--json").stdout)
+    assert repaired["orphan_blobs_deleted"] == 1 and not blobs.exists(orphan) and not temp.exists()
+    with Session(engine) as session:
+        assert session.get(Shape, lost_id).status == "failed"
+        queued = set(session.scalars(select(Job.shape_id).where(Job.status == "queued")))
+        assert {jobless_id, hollow_id} <= queued
+        after = examine(session, blobs, grace_s=0)
+    assert after.missing_file == [lost_id]  # reported, not repairable: the upload is gone
+    assert not (after.no_job or after.orphan_blobs or after.stale_temp)
+    engine.dispose()
+
+
+@pytest.mark.parametrize("backend", ["sqlite"])
+def test_reindex_redescribes_other_params_versions_and_resumes(make_settings, backend, live_service):
+    settings = make_settings(backend)
+    engine = make_engine(settings)
+    writer = session_factory(engine, write=True)
+    blobs = BlobStore(settings.data_dir)
+    with transaction(writer) as session:
+        ids = []
+        for variant in (54, 55):
+            shape, job = _shape(session, blobs, mesh_bytes("torus", variant), status="ready", params_version="old")
+            session.execute(update(Job).where(Job.id == job.id).values(status="done"))
+            ids.append(shape.id)
+    first = _cli(settings, "reindex", "--no-wait").stdout
+    assert "2 shape(s) to re-describe, 2 job(s) queued now" in first
+    again = _cli(settings, "reindex", "--no-wait").stdout  # resumable: nothing queued twice
+    assert "0 job(s) queued now, 2 already pending" in again
+    live_service(settings, workers=1)
+    done = _cli(settings, "reindex", "--timeout-s", "180")
+    assert "2 ready at" in done.stdout, done.stdout
+    target = settings.params().version
+    with Session(engine) as session:
+        assert {session.get(Shape, i).params_version for i in ids} == {target}
+    assert "0 shape(s) to re-describe" in _cli(settings, "reindex").stdout
+    engine.dispose()
+
+
+@pytest.mark.parametrize("backend", ["sqlite"])
+def test_request_ids_json_logs_and_metrics(make_settings, backend, caplog):
+    settings = make_settings(backend)
+    app = create_app(settings)  # configures logging (WARNING in tests): capture INFO after it
+    caplog.set_level(logging.INFO)
+    with TestClient(app) as client:
+        given = client.get("/v1/shapes", headers={"X-Request-ID": "trace-42"})
+        assert given.headers["x-request-id"] == "trace-42"
+        made = client.get("/v1/shapes", headers={"X-Request-ID": "bad id with spaces" * 10})
+        assert len(made.headers["x-request-id"]) == 32 and " " not in made.headers["x-request-id"]
+        upload = client.post(
+            "/v1/shapes", files={"file": ("m.off", mesh_bytes("torus", 56))}, headers={"X-Request-ID": "up-1"}
+        )
+        assert upload.status_code == 202
+        engine = make_engine(settings)
+        writer = session_factory(engine, write=True)
+        with transaction(writer) as session:
+            finish_job(session, claim_job(session, "test", 10, 3), duration_s=0.7)
+        engine.dispose()
+        text = client.get("/metrics").text
+    lines = [json.loads(JsonFormatter().format(r)) for r in caplog.records]
+    queued = [line for line in lines if line["message"] == "shape queued"]
+    assert queued and queued[0]["request_id"] == "up-1" and queued[0]["job_id"] == upload.json()["job_id"]
+    access = [line for line in lines if line["logger"] == "sparseshape.access" and line.get("request_id") == "trace-42"]
+    assert access and access[0]["status"] == 200
+    assert 'sparseshape_http_request_duration_seconds_bucket{le="0.1",method="GET",route="/v1/shapes"' in text
+    assert 'sparseshape_jobs{status="done"} 1.0' in text and 'sparseshape_jobs{status="queued"} 0.0' in text
+    assert 'sparseshape_job_duration_seconds_bucket{le="1.0"} 1.0' in text
+    assert "sparseshape_job_duration_seconds_sum 0.7" in text
+    assert "sparseshape_index_size 0.0" in text and "sparseshape_database_up 1.0" in text
+
+
+def test_job_id_reaches_worker_log_lines():
+    record = logging.LogRecord("sparseshape.worker", logging.INFO, __file__, 1, "x", (), None)
+    token = job_id.set(7)
+    try:
+        made = _record_with_context("sparseshape.worker", logging.INFO, __file__, 1, "job done", (), None)
+    finally:
+        job_id.reset(token)
+    assert json.loads(JsonFormatter().format(made))["job_id"] == 7
+    assert "job_id" not in json.loads(JsonFormatter().format(record))
