@@ -99,6 +99,7 @@ def _document_errors(app: FastAPI) -> None:
                     responses.setdefault(
                         "413", {**error, "description": "the request body is over the limit"}
                     )
+                    responses.setdefault("400", {**error, "description": "malformed multipart body"})
         components = schema.setdefault("components", {}).setdefault("schemas", {})
         for name in ("HTTPValidationError", "ValidationError"):
             components.pop(name, None)

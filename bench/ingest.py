@@ -61,10 +61,11 @@ def stage_rows(sizes: list[int], repeats: int) -> list[dict]:
                 # processes share the cores and stretch the wall clock
                 runs.append({"load+clean": load_s, **described.timings, "total": total,
                              "cpu_total": time.process_time() - cpu})
-            row = {"vertices": described.n_vertices, "descriptors": described.n_descriptors,
+            row = {"vertices": described.n_vertices, "n_descriptors": described.n_descriptors,
                    "ksvd_iterations": described.ksvd_iterations, "repeats": repeats}
             row.update({k: statistics.median(r[k] for r in runs) for k in runs[0]})
             rows.append(row)
+            print(json.dumps(row), file=sys.stderr, flush=True)  # progress: slow on a loaded machine
     return rows
 
 
@@ -106,6 +107,8 @@ def scaling_rows(batch: int, size: int) -> list[dict]:
             outputs = [json.loads(c.communicate()[0].decode().strip().splitlines()[-1]) for c in children]
             wall = time.perf_counter() - started
             busy = max(o["seconds"] for o in outputs)  # the describing only (no start-up or mesh building)
+            print(json.dumps({"pinned": pinned, "processes": processes, "seconds": busy}), file=sys.stderr,
+                  flush=True)
             rows.append({"pinned": pinned, "processes": processes, "batch": batch, "vertices": size,
                          "seconds": busy, "wall_s": wall, "shapes_per_min": 60 * batch / busy,
                          "cpu_s": sum(o["cpu_s"] for o in outputs),
@@ -238,7 +241,7 @@ def main() -> None:
         keys = ["load+clean", "laplacian", "eigenpairs", "descriptors", "ksvd", "total", "cpu_total"]
         print(f"{'vertices':>8} {'desc':>6} " + " ".join(f"{k:>11}" for k in keys) + "   (median s, 1 thread)")
         for r in result["stages"]:
-            print(f"{r['vertices']:>8} {r['descriptors']:>6} " + " ".join(f"{r.get(k, 0.0):>11.3f}" for k in keys))
+            print(f"{r['vertices']:>8} {r['n_descriptors']:>6} " + " ".join(f"{r.get(k, 0.0):>11.3f}" for k in keys))
     for r in result["scaling"]:
         print(f"pinned={r['pinned']!s:<5} processes={r['processes']} batch={r['batch']}x{r['vertices']}: "
               f"{r['seconds']:.2f} s, {r['shapes_per_min']:.1f} shapes/min, "

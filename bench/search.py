@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numba
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from bench.meshes import bumpy_sphere, bumpy_torus
 from sparseshape import Params, describe, distance, load_mesh, score_many
@@ -46,7 +47,8 @@ def learned_dictionaries(max_iter: int = 200, n_shared: int = 4) -> tuple[np.nda
     params = Params(max_iter=max_iter)
     bases, descriptors = [], []
     for data, fmt in blobs:
-        described = describe(load_mesh(data, fmt), params)
+        with threadpool_limits(1):  # BLAS threads only spin against numba's and other processes here
+            described = describe(load_mesh(data, fmt), params)
         bases.append(described.dictionary)
         descriptors.append(described.descriptors)
     return np.stack(bases), np.concatenate(descriptors)
@@ -150,7 +152,8 @@ def budget_study(budgets: list[int], top: int = 10) -> dict:
     if not paths:
         raise SystemExit(f"no meshes under {SHARED}")
     meshes = [load_mesh(str(p)) for p in paths]
-    described = [describe(m) for m in meshes]
+    with threadpool_limits(1):
+        described = [describe(m) for m in meshes]
     labels = [p.parent.name for p in paths]
     Ds = np.stack([d.dictionary for d in described])
     out: dict = {"meshes": len(paths), "classes": len(set(labels)), "budgets": {}}
@@ -241,8 +244,10 @@ def main() -> None:
         print(f"{r['shapes']:>7} {r['descriptors']:>6} {r['seconds']:>9.4f} {r['best_s']:>7.4f} "
               f"{r['pairs_per_s'] / 1e6:>9.1f} {r['index_mb']:>9.2f} {r['peak_mb']:>8.1f} "
               f"{r['loop_s_extrapolated']:>8.2f} {r['speedup_vs_loop']:>7.1f} "
-              f"{r['sklearn_s_extrapolated']:>10.1f} {r.get('speedup_vs_sklearn', float('nan')):>7.0f}")
-    print("* extrapolated linearly from a subset of the dictionaries (same data, same run)")
+              f"{r['sklearn_s_extrapolated']:>10.1f} {r.get('speedup_vs_sklearn', float('nan')):>7.0f} "
+              f"{r['max_rel_diff_loop']:>8.1e}")
+    print("* extrapolated linearly from a subset of the dictionaries (same data, same run); rel diff: the largest "
+          "relative difference from the reference loop on that subset")
 
 
 if __name__ == "__main__":

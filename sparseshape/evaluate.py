@@ -115,9 +115,7 @@ def read_dataset(folder: str | Path) -> list[tuple[str, str]]:
     folder = Path(folder)
     labels = folder / "labels.csv"
     if not labels.is_file():
-        raise ValueError(
-            f"{labels} does not exist: a dataset folder needs labels.csv (file,class) and meshes/"
-        )
+        raise ValueError(f"{labels} does not exist: a dataset folder needs labels.csv (file,class) and meshes/")
     with labels.open(newline="") as handle:
         reader = csv.DictReader(handle)
         if reader.fieldnames is None or not {"file", "class"} <= set(reader.fieldnames):
@@ -125,9 +123,7 @@ def read_dataset(folder: str | Path) -> list[tuple[str, str]]:
         rows = [(row["file"].strip(), row["class"].strip()) for row in reader if row["file"].strip()]
     missing = [file for file, _ in rows if not (folder / "meshes" / file).is_file()]
     if missing:
-        raise ValueError(
-            f"{len(missing)} meshes named in {labels} are missing from meshes/, e.g. {missing[0]}"
-        )
+        raise ValueError(f"{len(missing)} meshes named in {labels} are missing from meshes/, e.g. {missing[0]}")
     if not rows:
         raise ValueError(f"{labels} lists no meshes")
     return rows
@@ -195,10 +191,7 @@ def run_evaluation(
     notify = progress or (lambda stage, done, total: None)
     cache = Path(cache_dir) if cache_dir is not None else None
     rows = read_dataset(folder)
-    shapes = [
-        _Shape(file, label, folder / "meshes" / file, _sha256(folder / "meshes" / file))
-        for file, label in rows
-    ]
+    shapes = [_Shape(file, label, folder / "meshes" / file, _sha256(folder / "meshes" / file)) for file, label in rows]
     timings: dict[str, float] = {}
     failures: list[dict[str, str]] = []
     code = code_digest()
@@ -218,9 +211,7 @@ def run_evaluation(
             else:
                 database.append((shape, result))
         if len(database) < 2:
-            raise ValueError(
-                f"only {len(database)} database shapes could be described; see failures: {failures}"
-            )
+            raise ValueError(f"only {len(database)} database shapes could be described; see failures: {failures}")
         db_labels = [s.label for s, _ in database]
         dictionaries = np.stack([r["dictionary"] for _, r in database]).astype(np.float32)
 
@@ -265,9 +256,7 @@ def run_evaluation(
         # 3. distances
         started = time.perf_counter()
         distances = {
-            "ours": _score(
-                pool, dictionaries, [q["descriptors"] for q in queries], params, "scoring queries", notify
-            )
+            "ours": _score(pool, dictionaries, [q["descriptors"] for q in queries], params, "scoring queries", notify)
         }
         vocabulary = baselines.learn_vocabulary([r["hks"] for _, r in database], seed=seed)
         db_bof = np.stack([baselines.bag_of_features(r["hks"], vocabulary) for _, r in database])
@@ -297,18 +286,14 @@ def run_evaluation(
             }
             for method in METHODS
         }
-        per_class = _per_class(
-            distances["ours"], db_labels, query_labels, query_strengths, leave_out, strengths
-        )
+        per_class = _per_class(distances["ours"], db_labels, query_labels, query_strengths, leave_out, strengths)
         query_details = _query_details(queries, distances, db_labels, leave_out, database)
 
         # 4. complete shapes
         complete_scores: dict[str, dict[str, float]] = {}
         if complete:
             started = time.perf_counter()
-            own = _score(
-                pool, dictionaries, [r["descriptors"] for _, r in database], params, "complete", notify
-            )
+            own = _score(pool, dictionaries, [r["descriptors"] for _, r in database], params, "complete", notify)
             complete_scores["ours"] = metrics.retrieval_scores(own, db_labels).as_dict()
             complete_scores["hks_bof"] = metrics.retrieval_scores(
                 baselines.l1_distances(db_bof, db_bof), db_labels
@@ -380,7 +365,7 @@ def run_evaluation(
         queries=query_details,
         failures=failures,
         timings=timings,
-        versions=software_versions(),
+        versions=dict(software_versions(), core=code),
         created=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
     )
 
@@ -395,9 +380,7 @@ def _limit_threads() -> None:
         from threadpoolctl import threadpool_limits
 
         threadpool_limits(1)
-    except (
-        ImportError
-    ):  # threadpoolctl is a service dependency; without it the env vars set below still apply
+    except ImportError:  # threadpoolctl is a service dependency; without it the env vars set below still apply
         pass
     import numba
 
@@ -430,9 +413,7 @@ def _executor(workers: int) -> Executor:
     )
 
 
-def _run(
-    pool: Executor, fn: Callable[..., Any], tasks: list[tuple], stage: str, notify: Progress
-) -> list[Any]:
+def _run(pool: Executor, fn: Callable[..., Any], tasks: list[tuple], stage: str, notify: Progress) -> list[Any]:
     futures = [pool.submit(fn, *task) for task in tasks]
     notify(stage, 0, len(futures))
     results: list[Any] = [None] * len(futures)
@@ -538,9 +519,7 @@ def _dictionary_task(descriptors: np.ndarray, params: Params, cache: str | None,
     return dictionary
 
 
-def _score_task(
-    dictionaries: np.ndarray, descriptor_sets: list[np.ndarray], sparsity: int, coding: str
-) -> np.ndarray:
+def _score_task(dictionaries: np.ndarray, descriptor_sets: list[np.ndarray], sparsity: int, coding: str) -> np.ndarray:
     """Rows of eq. 9 distances: one per descriptor set, one column per dictionary."""
     if coding == "exact":
         from sparseshape.similarity import distance
@@ -617,15 +596,11 @@ def _per_class(
         for s in strengths:
             index = [i for i, q in enumerate(query_labels) if q == label and query_strengths[i] == s]
             if index:
-                table[label][str(s)] = metrics.top_k_hit_rate(
-                    [rankings[i] for i in index], [label] * len(index), 3
-                )
+                table[label][str(s)] = metrics.top_k_hit_rate([rankings[i] for i in index], [label] * len(index), 3)
     return table
 
 
-def _first_hit_rank(
-    distances: np.ndarray, db_labels: list[str], label: str, exclude: np.ndarray | None
-) -> int:
+def _first_hit_rank(distances: np.ndarray, db_labels: list[str], label: str, exclude: np.ndarray | None) -> int:
     order = np.argsort(distances, kind="stable")
     if exclude is not None:
         order = order[~exclude[order]]
@@ -651,9 +626,7 @@ def _query_details(
         }
         for method in METHODS:
             entry[f"{method}_rank"] = _first_hit_rank(distances[method][i], db_labels, q["label"], None)
-            entry[f"{method}_rank_loo"] = _first_hit_rank(
-                distances[method][i], db_labels, q["label"], leave_out[i]
-            )
+            entry[f"{method}_rank_loo"] = _first_hit_rank(distances[method][i], db_labels, q["label"], leave_out[i])
         order = np.argsort(distances["ours"][i], kind="stable")
         order = order[~leave_out[i][order]]
         entry["ours_top5_loo"] = [database[j][0].label for j in order[:5]]
@@ -719,12 +692,8 @@ def _sweep(
         if varied.version == params.version:
             dictionaries = np.stack([database[i][1]["dictionary"] for i in keep_db])
         else:
-            tasks = [
-                (database[i][1]["descriptors"], varied, _str(cache), database[i][0].sha256) for i in keep_db
-            ]
-            dictionaries = np.stack(
-                _run(pool, _dictionary_task, tasks, f"sweep K={n_atoms} T={sparsity}", notify)
-            )
+            tasks = [(database[i][1]["descriptors"], varied, _str(cache), database[i][0].sha256) for i in keep_db]
+            dictionaries = np.stack(_run(pool, _dictionary_task, tasks, f"sweep K={n_atoms} T={sparsity}", notify))
         distances = _score(
             pool,
             dictionaries.astype(np.float32),
@@ -806,7 +775,7 @@ def _save(file: Path | None, values: dict[str, Any]) -> None:
         return
     file.parent.mkdir(parents=True, exist_ok=True)
     temporary = file.with_name(f"{file.stem}.{os.getpid()}.tmp.npz")
-    np.savez(temporary, **{k: np.asarray(v) for k, v in values.items()})
+    np.savez(temporary, **{k: np.asarray(v) for k, v in values.items()})  # type: ignore[arg-type]
     os.replace(temporary, file)
 
 
@@ -892,11 +861,7 @@ def render_markdown(report: EvaluationReport, heading_level: int = 2) -> str:
             name = row["strengths"]
             cells = [_hits(_row_for(report.incomplete[m][mode], name)) for m in METHODS]
             label = name.replace("<=", "≤ ")
-            add(
-                f"| {label} | {100 * row['missing_rate']:.1f}% | "
-                + " | ".join(cells)
-                + f" | {row['n_queries']} |"
-            )
+            add(f"| {label} | {100 * row['missing_rate']:.1f}% | " + " | ".join(cells) + f" | {row['n_queries']} |")
         add("")
     if report.complete:
         add(f"{h}# Complete-shape retrieval (each database shape queries the others; paper's Table 4)")
@@ -906,9 +871,7 @@ def render_markdown(report: EvaluationReport, heading_level: int = 2) -> str:
         for m in METHODS:
             s = report.complete[m]
             add(
-                f"| {METHOD_NAMES[m]} | "
-                + " | ".join(f"{s[key]:.4f}" for key in ("nn", "ft", "st", "e", "dcg"))
-                + " |"
+                f"| {METHOD_NAMES[m]} | " + " | ".join(f"{s[key]:.4f}" for key in ("nn", "ft", "st", "e", "dcg")) + " |"
             )
         add("")
     if report.per_class:
@@ -939,10 +902,7 @@ def render_markdown(report: EvaluationReport, heading_level: int = 2) -> str:
     if worst:
         add(f"{h}# Ours' leave-one-out misses (first same-class result below rank 3)")
         add("")
-        add(
-            "| query source | class | strength | missing | first hit (ours / HKS-BoF / Shape-DNA) "
-            "| ours top 5 |"
-        )
+        add("| query source | class | strength | missing | first hit (ours / HKS-BoF / Shape-DNA) | ours top 5 |")
         add("|---|---|---|---|---|---|")
         for q in sorted(worst, key=lambda q: (q["class"], q["strength"]))[:40]:
             add(
@@ -1006,9 +966,7 @@ def write_plot(reports: Iterable[EvaluationReport], path: str | Path) -> None:
             ax.set_ylim(0, 102)
             ax.set_xlabel("missing area (%), strengths 1-3")
             ax.set_ylabel("hit rate (%)")
-            ax.set_title(
-                f"{report.dataset}: {'originals in database' if mode == 'with_original' else 'leave-one-out'}"
-            )
+            ax.set_title(f"{report.dataset}: {'originals in database' if mode == 'with_original' else 'leave-one-out'}")
             ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=7, loc="lower left")
     figure.tight_layout()

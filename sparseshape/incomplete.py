@@ -117,9 +117,7 @@ def make_incomplete(
         raise ValueError(f"style must be one of {STYLES}, got {style!r}")
     if not isinstance(strength, (int, np.integer)) or not 1 <= strength <= len(targets):
         raise ValueError(f"strength must be an integer in 1..{len(targets)}, got {strength!r}")
-    if any(not 0.0 < t < 0.9 for t in targets) or any(
-        b <= a for a, b in zip(targets, targets[1:], strict=False)
-    ):
+    if any(not 0.0 < t < 0.9 for t in targets) or any(b <= a for a, b in zip(targets, targets[1:], strict=False)):
         raise ValueError(f"targets must increase within (0, 0.9), got {targets}")
     vertices = np.asarray(mesh.vertices, dtype=np.float64)
     faces = np.asarray(mesh.faces, dtype=np.int64)
@@ -166,9 +164,7 @@ def make_incomplete_series(
 ) -> list[IncompleteShape]:
     """All strengths 1..len(targets) of one seed: nested cuts, ``[make_incomplete(mesh, k, seed) ...]``."""
     # The levels are nested and deterministic, so level k of the series equals make_incomplete(mesh, k, seed).
-    return [
-        make_incomplete(mesh, k, seed=seed, style=style, targets=targets) for k in range(1, len(targets) + 1)
-    ]
+    return [make_incomplete(mesh, k, seed=seed, style=style, targets=targets) for k in range(1, len(targets) + 1)]
 
 
 def _edge_graph(vertices: np.ndarray, faces: np.ndarray) -> sp.csr_matrix:
@@ -307,9 +303,7 @@ def _cut(
     if best is None:
         raise InvalidMeshError(f"could not cut the mesh to a missing rate of {target:.1%}")
     if best[0] > TOLERANCE:
-        warnings.warn(
-            no_good_cut.format(tol=TOLERANCE, target=target, rate=best[3]), RuntimeWarning, stacklevel=3
-        )
+        warnings.warn(no_good_cut.format(tol=TOLERANCE, target=target, rate=best[3]), RuntimeWarning, stacklevel=3)
     return best[1], best[2]
 
 

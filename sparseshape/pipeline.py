@@ -103,7 +103,11 @@ class Params:
 
 
 PRESETS: dict[str, Params] = {
+    # The paper's method and parameters (§5.1), bit for bit.
     "paper": Params(),
+    # Beyond the paper (issue 8, docs/evaluation.md): holes capped before the spectrum, and K-SVD stopped at 50
+    # iterations, where dictionaries still describe their own shape but not yet everything else.
+    "robust": Params(preset="robust", cap_holes=True, max_iter=50),
 }
 
 

@@ -6,7 +6,6 @@ import numpy as np
 
 from sparseshape.sparse import (
     _as_real_2d,
-    _grams,
     _parallelism,
     _prepare_signals,
     _score_kernel,
@@ -121,8 +120,8 @@ def score_many(dictionaries: np.ndarray, descriptors: np.ndarray, sparsity: int 
     -----
     One compiled pass, parallel over (dictionary, block of 128 descriptors) pairs. Each dictionary's Gram
     matrix is computed once; each descriptor is coded by greedy Batch-OMP (Rubinstein, Zibulevsky, Elad 2008)
-    on the Gram matrix and its correlations, never forming an (S, K, n) array: memory is a float64 copy of
-    the dictionaries, their Gram matrices and the descriptors, O(S K (d + K) + n d). Calls with
+    on the Gram matrix and its correlations, never forming an (S, K, n) array nor copying the dictionaries:
+    extra memory is O(n d + S n / 128) (the descriptor panels and the per-block sums), whatever S. Calls with
     ``S * n < sparse.SERIAL_BELOW`` run on the calling thread (see there why).
     """
     Ds = _validate_dictionaries(dictionaries)
@@ -131,7 +130,9 @@ def score_many(dictionaries: np.ndarray, descriptors: np.ndarray, sparsity: int 
     if Ds.shape[0] == 0:
         return np.zeros(0)
     FT, norms2 = _prepare_signals(X)
-    D64 = np.ascontiguousarray(Ds, dtype=np.float64)  # (S, d, K): the size of the stored dictionaries
+    # float32 or float64 as stored (no copy of the index); Gram matrices computed inside the kernel, per task
+    stack = np.ascontiguousarray(Ds)
+    no_grams = np.empty((0, stack.shape[2], stack.shape[2]))
     with _parallelism(Ds.shape[0] * X.shape[0]) as n_tasks:
-        partial = _score_kernel(D64, _grams(D64, n_tasks), FT, norms2, X.shape[0], T, np.empty(0), n_tasks)
+        partial = _score_kernel(stack, no_grams, FT, norms2, X.shape[0], T, np.empty(0), n_tasks)
     return partial.sum(axis=1) / X.shape[0]

@@ -515,7 +515,10 @@ def _grams(dictionaries, n_tasks):  # pragma: no cover - compiled
 def _score_kernel(D64, G, FT, norms2, n, T, errors, n_tasks):  # pragma: no cover - compiled
     """Greedy-OMP error sums per (dictionary, descriptor block), (S, n_blocks): one pass, no (S, K, n).
 
-    With S = 1 and ``errors`` of shape (n,), the per-signal errors are written there too.
+    With S = 1 and ``errors`` of shape (n,), the per-signal errors are written there too. ``D64`` may be float32
+    (each entry is widened exactly to float64 where it is used, so the result is the same bytes as for a
+    float64 copy). ``G`` of shape (0, K, K) means: compute each dictionary's Gram matrix in the task that needs
+    it, rather than an (S, K, K) array up front (1.1 KB per shape).
 
     Used by ``similarity`` as well. The kernels that call ``_omp_block`` live in this file because numba's
     cache is invalidated per source file: a kernel cached from another file would keep a stale copy.
@@ -525,17 +528,26 @@ def _score_kernel(D64, G, FT, norms2, n, T, errors, n_tasks):  # pragma: no cove
     n_items = S * n_blocks
     partial = np.empty((S, n_blocks))
     per_signal = errors.shape[0] == n and S == 1
+    own_grams = G.shape[0] == 0
     n_tasks = min(n_items, n_tasks)
     for task in prange(n_tasks):
         ws = _workspace(K, T)
         err = ws[6]
         lo, hi = _task_range(task, n_tasks, n_items)
+        Gs = np.empty((K, K))
+        current = -1
         for item in range(lo, hi):
             s = item // n_blocks
             blk = item - s * n_blocks
             start = blk * BLOCK
             nb = min(BLOCK, n - start)
-            _omp_block(D64[s], G[s], FT[blk], norms2[blk], T, ws, False)
+            if own_grams:
+                if s != current:  # a task's items run through the dictionaries in order: one Gram each
+                    Gs = _gram(D64[s])
+                    current = s
+            else:
+                Gs = G[s]
+            _omp_block(D64[s], Gs, FT[blk], norms2[blk], T, ws, False)
             acc = 0.0
             for b in range(nb):
                 acc += err[b]

@@ -25,33 +25,23 @@ def register(app: typer.Typer) -> None:
 
 def evaluate(
     dataset_dir: Annotated[Path, typer.Argument(help="Folder with labels.csv (file,class) and meshes/.")],
-    out: Annotated[Path, typer.Option(help="Where evaluation.md, the JSON and the PNGs are written.")] = Path(
-        "docs"
-    ),
+    out: Annotated[Path, typer.Option(help="Where evaluation.md, the JSON and the PNGs are written.")] = Path("docs"),
     workers: Annotated[int, typer.Option(min=1, help="Worker processes (one BLAS/numba thread each).")] = 1,
     queries_per_class: Annotated[int, typer.Option(min=1, help="Shapes per class cut into queries.")] = 3,
-    preset: Annotated[
-        str, typer.Option(help="Parameter preset of the method (sparseshape.PRESETS).")
-    ] = "paper",
+    preset: Annotated[str, typer.Option(help="Parameter preset of the method (sparseshape.PRESETS).")] = "paper",
     max_iter: Annotated[int | None, typer.Option(help="Override the preset's K-SVD iterations.")] = None,
     style: Annotated[str, typer.Option(help="Cut style: parts or holes.")] = "parts",
     seed: Annotated[int, typer.Option(help="Seeds the choice of query shapes and their cuts.")] = 0,
-    sweep: Annotated[
-        bool, typer.Option("--sweep/--no-sweep", help="Sparsity / dictionary-size sweep.")
-    ] = True,
+    sweep: Annotated[bool, typer.Option("--sweep/--no-sweep", help="Sparsity / dictionary-size sweep.")] = True,
     sweep_subset: Annotated[
         int | None, typer.Option(min=2, help="Run the sweep on this many (seeded) classes only.")
     ] = None,
     sweep_max_iter: Annotated[int | None, typer.Option(min=1, help="K-SVD iterations in the sweep.")] = None,
-    complete: Annotated[
-        bool, typer.Option("--complete/--no-complete", help="Complete-shape NN/FT/ST/E/DCG.")
-    ] = True,
+    complete: Annotated[bool, typer.Option("--complete/--no-complete", help="Complete-shape NN/FT/ST/E/DCG.")] = True,
     cache: Annotated[Path | None, typer.Option(help="Cache folder (content hash + params version).")] = Path(
         ".eval-cache"
     ),
-    no_cache: Annotated[
-        bool, typer.Option("--no-cache", help="Recompute everything, write nothing cached.")
-    ] = False,
+    no_cache: Annotated[bool, typer.Option("--no-cache", help="Recompute everything, write nothing cached.")] = False,
     name: Annotated[
         str | None,
         typer.Option(help="Report name (default: the folder's name, plus '-PRESET' unless paper)."),
@@ -129,7 +119,7 @@ class _progress_bar:
     """A rich progress bar, one line per stage, driven by the engine's ``progress(stage, done, total)``."""
 
     def __init__(self, console) -> None:
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
 
         self._progress = Progress(
             TextColumn("{task.description:<28}"),
@@ -138,7 +128,7 @@ class _progress_bar:
             TimeElapsedColumn(),
             console=console,
         )
-        self._tasks: dict[str, int] = {}
+        self._tasks: dict[str, TaskID] = {}
 
     def __enter__(self):
         self._progress.__enter__()

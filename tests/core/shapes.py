@@ -91,9 +91,7 @@ def make_creature(
         angle = np.arccos(np.clip(unit @ direction, -1.0, 1.0))
         inside = angle < limb.width
         # a rounded bump: the radial push falls smoothly to zero at the limb's rim
-        profile = (
-            np.sqrt(np.clip(np.cos(0.5 * np.pi * np.minimum(angle / limb.width, 1.0)), 0.0, None)) * inside
-        )
+        profile = np.sqrt(np.clip(np.cos(0.5 * np.pi * np.minimum(angle / limb.width, 1.0)), 0.0, None)) * inside
         points = points + (limb.length * profile)[:, None] * unit
         points = _bend_limb(points, inside, direction, limb.length, bend * rng.uniform(-1, 1), rng)
     rotation = trimesh.transformations.random_rotation_matrix(rng.random(3))[:3, :3]

@@ -100,10 +100,7 @@ def test_bad_folder_raises(tmp_path):
 
 
 def test_importing_the_engine_loads_no_plotting_or_terminal_package():
-    code = (
-        "import sys, sparseshape.evaluate\n"
-        "print([m for m in ('matplotlib', 'rich', 'typer') if m in sys.modules])"
-    )
+    code = "import sys, sparseshape.evaluate\nprint([m for m in ('matplotlib', 'rich', 'typer') if m in sys.modules])"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
 

@@ -140,3 +140,9 @@ def test_capping_keeps_descriptors_on_original_vertices_only():
     assert capped.n_vertices == mesh.n_vertices
     assert "capping" in capped.timings
     assert not np.allclose(capped.descriptors, plain.descriptors)  # the spectrum changed
+
+
+def test_robust_preset_differs_from_paper_only_where_documented():
+    robust, paper = PRESETS["robust"], PRESETS["paper"]
+    assert robust.version != paper.version
+    assert replace(robust, preset="paper", cap_holes=False, max_iter=paper.max_iter) == paper

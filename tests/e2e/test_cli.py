@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+import time
 from pathlib import Path
 
 import numpy as np
@@ -94,6 +95,14 @@ def test_unreachable_service_is_one_clear_line(tmp_path: Path):
     assert "cannot reach the service" in result.stderr
 
 
+def wait_until_idle(client: Client, timeout: float = 180.0) -> None:
+    deadline = time.monotonic() + timeout
+    while any(s.status in ("queued", "processing") for s in client.list()):
+        if time.monotonic() > deadline:
+            raise AssertionError(f"shapes still pending after {timeout:.0f} s")
+        time.sleep(0.5)
+
+
 def test_client_round_trip(e2e_service, tmp_path: Path):
     path = write_mesh(tmp_path, "capsule-long", "capsule", 1, fmt="stl")
     with Client(e2e_service.base_url, timeout=120) as client:
@@ -111,7 +120,9 @@ def test_client_round_trip(e2e_service, tmp_path: Path):
         vertices, faces = client.mesh(shape.id)
         assert vertices.shape[1] == 3 and faces.shape[1] == 3 and faces.max() < len(vertices)
 
-        # a query given as arrays (sent as PLY) and as bytes; the same class comes first
+        # a query given as arrays (sent as PLY) and as bytes; the same class comes first. Other tests of this
+        # module share the service: wait until nothing is pending, so both searches see the same library.
+        wait_until_idle(client)
         query = procedural_mesh("capsule", 3)
         by_arrays = client.search((np.asarray(query.vertices), np.asarray(query.faces)), top_k=3)
         assert by_arrays.matches[0].label == "pill"

@@ -130,8 +130,8 @@ def test_reindex_redescribes_other_params_versions_and_resumes(make_settings, ba
     again = _cli(settings, "reindex", "--no-wait").stdout  # resumable: nothing queued twice
     assert "0 job(s) queued now, 2 already pending" in again
     live_service(settings, workers=1)
-    done = _cli(settings, "reindex", "--timeout-s", "180")
-    assert "2 ready at" in done.stdout, done.stdout
+    done = _cli(settings, "reindex", "--timeout-s", "180")  # exit 0: all at the target (the worker may be quick)
+    assert "ready at" in done.stdout and "still pending" not in done.stdout, done.stdout
     target = settings.params().version
     with Session(engine) as session:
         assert {session.get(Shape, i).params_version for i in ids} == {target}
