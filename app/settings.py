@@ -25,7 +25,9 @@ class Settings(BaseSettings):
     sqlite_busy_timeout_ms: int = 15_000
 
     # numeric core
-    preset: str = "paper"
+    # "robust" beat "paper" at every missing rate and on complete shapes on both shared sets (docs/evaluation.md);
+    # "paper" is the faithful method.
+    preset: str = "robust"
     ksvd_max_iter: int | None = None  # overrides the preset's K-SVD iteration cap (tests use ~50)
 
     # uploads and queries

@@ -376,11 +376,13 @@ def run_evaluation(
 
 def _limit_threads() -> None:
     """Process initializer: one BLAS thread and one numba thread per worker process."""
+    for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+        os.environ.setdefault(name, "1")  # this child's own environment, before numba starts its threads
     try:
         from threadpoolctl import threadpool_limits
 
         threadpool_limits(1)
-    except ImportError:  # threadpoolctl is a service dependency; without it the env vars set below still apply
+    except ImportError:  # threadpoolctl is a service dependency; without it only numba is limited
         pass
     import numba
 
@@ -406,8 +408,8 @@ def _executor(workers: int) -> Executor:
         return _Inline()
     import multiprocessing
 
-    for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
-        os.environ.setdefault(name, "1")  # inherited by the spawned workers before they import numpy
+    # The children limit their pools in `_limit_threads`; setting NUMBA_NUM_THREADS in this process's environment
+    # instead would make numba raise at its next compile here once its threads have started.
     return ProcessPoolExecutor(
         max_workers=workers, mp_context=multiprocessing.get_context("spawn"), initializer=_limit_threads
     )

@@ -64,11 +64,9 @@ class QueryPool:
         self._executor = self._new_executor()
 
     def _new_executor(self) -> concurrent.futures.ProcessPoolExecutor:
-        from workers.threads import pin_environment
-
-        # The children must be born with one thread each: numba reads NUMBA_NUM_THREADS at import (which
-        # spawn's re-import of __main__ may trigger before any initializer runs) and refuses a later change.
-        pin_environment()
+        # The children pin their own thread pools in `_init_child`, before any parallel kernel starts numba's
+        # threads. This process's environment is left alone: once numba's threads run here (in-process tests,
+        # or an API that scored before), a changed NUMBA_NUM_THREADS makes numba's next compile raise.
         executor = concurrent.futures.ProcessPoolExecutor(
             max_workers=self.size, mp_context=multiprocessing.get_context("spawn"), initializer=_init_child
         )
