@@ -17,13 +17,21 @@ from app.store.models import Dictionary, Job, Shape
 TERMINAL = ("ready", "failed")
 
 
-def assert_consistent(settings: Settings) -> dict[str, int]:
+def assert_consistent(settings: Settings, processes_were_killed: bool = False) -> dict[str, int]:
     """No partial rows: every shape has its file and a job; every ready one its results; every failed one a
-    reason; no orphan blob or temp file (``sparseshape doctor`` with no grace period finds nothing)."""
+    reason; no orphan blob or temp file (``sparseshape doctor`` with no grace period finds nothing).
+
+    A process SIGKILLed while writing a blob necessarily leaves its temp file behind (never a row pointing at
+    it): with ``processes_were_killed`` those are allowed, and ``doctor --repair`` must remove them."""
     engine = make_engine(settings)
     try:
         with Session(engine) as session:
-            report = examine(session, BlobStore(settings.data_dir), repair=False, grace_s=0.0)
+            blobs = BlobStore(settings.data_dir)
+            report = examine(session, blobs, repair=False, grace_s=0.0)
+            if processes_were_killed and report.problems == report.as_dict()["stale_temp"] > 0:
+                examine(session, blobs, repair=True, grace_s=0.0)
+                session.commit()
+                report = examine(session, blobs, repair=False, grace_s=0.0)
             assert report.problems == 0, report.as_dict()
             no_job = session.scalars(
                 select(Shape.id).where(~select(Job.id).where(Job.shape_id == Shape.id).exists())

@@ -190,7 +190,7 @@ def test_api_restarted_during_uploads_keeps_every_accepted_upload(backend, make_
         engine.dispose()
         assert stored == total  # every accepted upload present, nothing extra
         wait_terminal(service.client, list(accepted.values()), timeout=240)
-        assert_consistent(settings)
+        assert_consistent(settings, processes_were_killed=True)
         print(f"{total} uploads across 3 API restarts (2 SIGKILL, 1 SIGTERM): {stored} stored")
     finally:
         thread.join(timeout=5)
