@@ -6,11 +6,7 @@ Pure numeric core (numpy, scipy, trimesh, robust-laplacian, numba). No web, data
 from sparseshape.errors import InvalidMeshError, ShapeError, SpectrumError
 from sparseshape.mesh import CleaningReport, Mesh, load_mesh
 from sparseshape.pipeline import PRESETS, Params, ShapeDescription, describe, describe_query
-
-try:  # TEMPORARY while similarity.py is being written; removed before the first release
-    from sparseshape.similarity import distance, reconstruction_errors, score_many
-except ModuleNotFoundError:
-    pass
+from sparseshape.similarity import distance, reconstruction_errors, score_many
 
 __all__ = [
     "PRESETS",

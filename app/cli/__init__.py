@@ -1,8 +1,8 @@
 """The `sparseshape` console script: one typer app, with commands registered by topic sub-modules."""
 
-import importlib
-
 import typer
+
+from app.cli import admin, client_cmds, evaluate, server
 
 app = typer.Typer(
     name="sparseshape",
@@ -11,17 +11,9 @@ app = typer.Typer(
     add_completion=False,
 )
 
-# Each sub-module exposes register(app); server: serve/worker/migrate, client_cmds: ingest/search/status,
-# evaluate: offline evaluation.
-_COMMAND_MODULES = ("server", "client_cmds", "evaluate", "admin")
-
-for _name in _COMMAND_MODULES:
-    try:
-        _module = importlib.import_module(f"app.cli.{_name}")
-    except ModuleNotFoundError as exc:  # a topic still being written must not break the others
-        if exc.name != f"app.cli.{_name}":
-            raise
-        continue
+# server: serve/worker/migrate; client_cmds: ingest/search/status; evaluate: offline evaluation;
+# admin: keys/requeue/doctor/reindex.
+for _module in (server, client_cmds, evaluate, admin):
     _module.register(app)
 
 
