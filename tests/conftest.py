@@ -262,26 +262,17 @@ class LiveService:
                 process.wait()
 
 
+def start_api(settings: Settings, port: int) -> subprocess.Popen:
+    """The API alone: uvicorn on ``port`` in a subprocess reading exactly ``settings``."""
+    command = [sys.executable, "-m", "uvicorn", "--factory", "app.main:create_app",
+               "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning"]
+    return subprocess.Popen(command, env=settings_env(settings), cwd=ROOT)
+
+
 def start_service(settings: Settings, workers: int = 1, ready_timeout: float = 60.0) -> LiveService:
     """Start uvicorn on a free port and ``workers`` worker processes; returns once ``/readyz`` answers 200."""
     port = free_port()
-    api = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "uvicorn",
-            "--factory",
-            "app.main:create_app",
-            "--host",
-            "127.0.0.1",
-            "--port",
-            str(port),
-            "--log-level",
-            "warning",
-        ],
-        env=settings_env(settings),
-        cwd=ROOT,
-    )
+    api = start_api(settings, port)
     service = LiveService(settings, f"http://127.0.0.1:{port}", api)
     for _ in range(workers):
         service.start_worker()

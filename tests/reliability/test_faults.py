@@ -22,7 +22,7 @@ from sqlalchemy import func, select
 from app.store.db import make_engine
 from app.store.models import Dictionary, Job, Shape
 from bench.soak import soak_mesh
-from tests.conftest import ROOT, settings_env, start_service
+from tests.conftest import ROOT, settings_env, start_api, start_service
 from tests.reliability.checks import assert_consistent, assert_up, wait_terminal
 
 FULL = os.environ.get("SPARSESHAPE_RELIABILITY_FULL") == "1"
@@ -109,23 +109,6 @@ def test_sigkill_workers_mid_job_every_upload_ends_ready_once(backend, make_sett
         service.stop()
 
 
-def _start_api(settings, port: int) -> subprocess.Popen:
-    command = [
-        sys.executable,
-        "-m",
-        "uvicorn",
-        "--factory",
-        "app.main:create_app",
-        "--host",
-        "127.0.0.1",
-        "--port",
-        str(port),
-        "--log-level",
-        "warning",
-    ]
-    return subprocess.Popen(command, env=settings_env(settings), cwd=ROOT)
-
-
 def _wait_ready(client: httpx.Client, timeout: float = 60.0) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -175,7 +158,7 @@ def test_api_restarted_during_uploads_keeps_every_accepted_upload(backend, make_
             time.sleep(1.0)
             service.api.send_signal(how)
             service.api.wait(timeout=30)
-            service.api = _start_api(settings, port)
+            service.api = start_api(settings, port)
             _wait_ready(service.client)
         thread.join(timeout=300)
         assert not thread.is_alive(), "the client never finished"
