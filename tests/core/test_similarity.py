@@ -6,6 +6,7 @@ import pytest
 from sparseshape import sparse
 from sparseshape.similarity import distance, reconstruction_errors, score_many
 from sparseshape.sparse import omp_errors
+from tests.core.omp_reference import positive_unit_rows, reference_omp
 
 
 def unit_columns(rng, shape):
@@ -13,25 +14,8 @@ def unit_columns(rng, shape):
     return D / np.linalg.norm(D, axis=-2, keepdims=True)
 
 
-def positive_unit_rows(rng, n, d=10):
-    X = np.abs(rng.standard_normal((n, d))) + 0.1
-    return X / np.linalg.norm(X, axis=1, keepdims=True)
-
-
 def textbook_errors(D, X, T):
-    """Greedy OMP residuals, one signal at a time, least squares by lstsq."""
-    errors = np.zeros(X.shape[0])
-    for i, f in enumerate(X):
-        support: list[int] = []
-        r = f.copy()
-        for _ in range(T):
-            c = np.abs(D.T @ r)
-            c[support] = -np.inf
-            support.append(int(np.argmax(c)))
-            g, *_ = np.linalg.lstsq(D[:, support], f, rcond=None)
-            r = f - D[:, support] @ g
-        errors[i] = r @ r
-    return errors
+    return reference_omp(D, X, T)[1]
 
 
 def with_near_duplicates(rng, S, gap):
