@@ -56,6 +56,10 @@ def search(
     explain_dictionary = None
     if explain is not None:
         position = full.position(explain)
+        if position is None:  # it may have become ready since the last (rate-limited) refresh
+            full = services.index.refresh(force=True)
+            candidates = full.select(label=label or None)
+            position = full.position(explain)
         if position is None:
             raise NotFound(f"shape {explain} is not searchable (unknown, not ready, or other parameters)")
         explain_dictionary = full.dictionaries[position]
