@@ -1,4 +1,4 @@
-"""``create_app(settings)``: the FastAPI app, its lifespan (engine, index, query pool), error handlers."""
+"""``create_app(settings)``: the FastAPI app, its lifespan (engine, index, query pool, scorer), error handlers."""
 
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.api import health, jobs, labels, metrics, search, shapes
-from app.api.compute import QueryPool
+from app.api.compute import QueryPool, Scorer
 from app.api.deps import Services
 from app.errors import AppError, error_body
 from app.logs import configure_logging, request_id
@@ -44,6 +44,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         services = _build_services(settings)
         app.state.services = services
+        services.scorer.warm_up_in_background()
         stop = threading.Event()
         refresher = threading.Thread(
             target=_refresh_loop, args=(services, stop), name="index-refresh", daemon=True
@@ -121,6 +122,7 @@ def _build_services(settings: Settings) -> Services:
         blobs=BlobStore(settings.data_dir),
         index=ShapeIndex(engine, params.version, min_interval_s=settings.index_refresh_s),
         pool=QueryPool(settings.query_pool_size, settings.query_timeout_s),
+        scorer=Scorer(settings.query_timeout_s),
     )
 
 

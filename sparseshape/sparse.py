@@ -421,6 +421,94 @@ def _omp_block(D, G, F, norms2, T, ws, want_codes):  # pragma: no cover - compil
 
 
 @njit(cache=True, error_model="numpy")
+def _errors_block_t2(D, G, F, norms2, ws):  # pragma: no cover - compiled
+    """``_omp_block`` for T = 2 without codes (score_many's hot loop): the same operations in the same order,
+    so the same bytes, with the atoms' squared norms read from G instead of the per-lane ``delta`` panel and
+    the first selection fused into the correlation pass (two atoms at a time, while their rows are in cache).
+    """
+    c, _, _, _, _, _, err, best, bi, invl, z1, wrow, bi2 = ws
+    d, K = D.shape
+    d4 = d - d % 4
+    for b in range(BLOCK):
+        best[b] = -1.0
+        bi[b] = -1
+    for k0 in range(0, K, 2):
+        k1 = min(k0 + 2, K)
+        if k1 - k0 == 2:
+            c0 = c[k0]
+            c1 = c[k0 + 1]
+            for b in range(BLOCK):
+                c0[b] = 0.0
+            for b in range(BLOCK):
+                c1[b] = 0.0
+            for t in range(0, d4, 4):
+                a0, a1, a2, a3 = D[t, k0], D[t + 1, k0], D[t + 2, k0], D[t + 3, k0]
+                e0, e1, e2, e3 = D[t, k0 + 1], D[t + 1, k0 + 1], D[t + 2, k0 + 1], D[t + 3, k0 + 1]
+                f0, f1, f2, f3 = F[t], F[t + 1], F[t + 2], F[t + 3]
+                for b in range(BLOCK):
+                    x0, x1, x2, x3 = f0[b], f1[b], f2[b], f3[b]
+                    c0[b] = c0[b] + a0 * x0 + a1 * x1 + a2 * x2 + a3 * x3
+                    c1[b] = c1[b] + e0 * x0 + e1 * x1 + e2 * x2 + e3 * x3
+            for t in range(d4, d):
+                a, e = D[t, k0], D[t, k0 + 1]
+                ft = F[t]
+                for b in range(BLOCK):
+                    c0[b] += a * ft[b]
+                    c1[b] += e * ft[b]
+        else:
+            ck = c[k0]
+            for b in range(BLOCK):
+                ck[b] = 0.0
+            for t in range(d):
+                a = D[t, k0]
+                ft = F[t]
+                for b in range(BLOCK):
+                    ck[b] += a * ft[b]
+        for k in range(k0, k1):  # _select's rule: delta = G[k, k] before the first step
+            if not G[k, k] > DEPENDENCE_TOL * G[k, k]:
+                continue
+            ck = c[k]
+            for b in range(BLOCK):
+                v = abs(ck[b])
+                take = v > best[b]
+                best[b] = v if take else best[b]
+                bi[b] = k if take else bi[b]
+    # _take_step for s = 0
+    for b in range(BLOCK):
+        invl[b] = 1.0 / np.sqrt(G[max(bi[b], 0), max(bi[b], 0)]) if bi[b] >= 0 else 0.0
+    for b in range(BLOCK):
+        z1[b] = c[max(bi[b], 0), b] * invl[b]
+    for b in range(BLOCK):
+        err[b] = norms2[b] - z1[b] * z1[b]
+    # _update_select_gain_first
+    for b in range(BLOCK):
+        best[b] = -1.0
+        bi2[b] = -1
+    for k in range(K):
+        gkk = G[k, k]
+        tk = DEPENDENCE_TOL * gkk
+        ck = c[k]
+        gk = G[k]
+        for b in range(BLOCK):
+            wrow[b] = gk[max(bi[b], 0)] * invl[b]
+        for b in range(BLOCK):
+            wk = wrow[b]
+            cv = ck[b] - z1[b] * wk
+            dv = gkk - wk * wk if bi[b] != k else -1.0
+            v = abs(cv) if dv > tk else -1.0
+            take = v > best[b]
+            best[b] = v if take else best[b]
+            bi2[b] = k if take else bi2[b]
+    for b in range(BLOCK):
+        k = max(bi2[b], 0)
+        wk = G[max(bi[b], 0), k] * invl[b]
+        dv = G[k, k] - wk * wk
+        err[b] -= best[b] * best[b] / dv if bi2[b] >= 0 else 0.0
+    for b in range(BLOCK):
+        err[b] = max(err[b], 0.0)
+
+
+@njit(cache=True, error_model="numpy")
 def _back_substitute(ws, T, b, coef):  # pragma: no cover - compiled
     """Coefficients on the selected atoms of lane b: solve R g = z."""
     z = ws[4]
@@ -437,7 +525,7 @@ def _task_range(task, n_tasks, n_items):  # pragma: no cover - compiled
     return (task * n_items) // n_tasks, ((task + 1) * n_items) // n_tasks
 
 
-@njit(parallel=True, cache=True, error_model="numpy")
+@njit(parallel=True, nogil=True, cache=True, error_model="numpy")
 def _omp_codes_kernel(D, G, FT, norms2, T, codes, errors, n_tasks):  # pragma: no cover - compiled
     d, K = D.shape
     n_blocks = FT.shape[0]
@@ -461,7 +549,7 @@ def _omp_codes_kernel(D, G, FT, norms2, T, codes, errors, n_tasks):  # pragma: n
                 errors[start + b] = err[b]
 
 
-@njit(parallel=True, cache=True, error_model="numpy")
+@njit(parallel=True, nogil=True, cache=True, error_model="numpy")
 def _exact_errors_kernel(D, G, X, T, errors, n_tasks):  # pragma: no cover - compiled
     """Best support of size <= T (T in {1, 2}) by enumeration; ``errors`` holds greedy's on entry."""
     d, K = D.shape
@@ -511,7 +599,7 @@ def _grams(dictionaries, n_tasks):  # pragma: no cover - compiled
     return G
 
 
-@njit(parallel=True, cache=True, error_model="numpy")
+@njit(parallel=True, nogil=True, cache=True, error_model="numpy")
 def _score_kernel(D64, G, FT, norms2, n, T, errors, n_tasks):  # pragma: no cover - compiled
     """Greedy-OMP error sums per (dictionary, descriptor block), (S, n_blocks): one pass, no (S, K, n).
 
@@ -547,7 +635,10 @@ def _score_kernel(D64, G, FT, norms2, n, T, errors, n_tasks):  # pragma: no cove
                     current = s
             else:
                 Gs = G[s]
-            _omp_block(D64[s], Gs, FT[blk], norms2[blk], T, ws, False)
+            if T == 2:
+                _errors_block_t2(D64[s], Gs, FT[blk], norms2[blk], ws)
+            else:
+                _omp_block(D64[s], Gs, FT[blk], norms2[blk], T, ws, False)
             acc = 0.0
             for b in range(nb):
                 acc += err[b]
@@ -824,33 +915,44 @@ def _pick_distinct(Xn, order, atoms, n_taken):  # pragma: no cover - compiled
 
 
 @njit(cache=True, error_model="numpy")
-def _replacement_candidates(X, norms2, R, atoms):  # pragma: no cover - compiled
+def _replacement_candidates(FT, norms2, R, atoms):  # pragma: no cover - compiled
     """Signals that may replace an atom: squared residual above 1e-10 of their energy.
 
-    ``atoms`` (P, d) are the atoms placed so far, one per row. Returns the candidates' indices (ascending),
-    squared residuals, and the largest |cosine| between each candidate and the ``atoms`` (0 when P = 0).
+    ``FT``, ``norms2`` are the signals' panels (see ``_prepare_signals``), ``R`` (n, d) their residuals and
+    ``atoms`` (P, d) the atoms placed so far, one per row. Returns the candidates' indices (ascending), squared
+    residuals, and the largest |cosine| between each candidate and the ``atoms`` (0 when P = 0).
+    This runs in most iterations of a long fit, so the cosines are taken a panel at a time, over the lanes.
     """
-    n, d = X.shape
+    n, d = R.shape
+    P = atoms.shape[0]
     idx = np.empty(n, dtype=np.int64)
     score = np.empty(n)
     coherence = np.empty(n)
+    best = np.empty(BLOCK)
+    c = np.empty((P, BLOCK))
+    atoms_by_column = np.ascontiguousarray(atoms.T)
     m = 0
-    for i in range(n):
-        r2 = 0.0
-        for t in range(d):
-            r2 += R[i, t] * R[i, t]
-        if not r2 > 1e-10 * norms2[i]:
-            continue
-        best = 0.0
-        for p in range(atoms.shape[0]):
-            acc = 0.0
+    for blk in range(FT.shape[0]):
+        _correlations(atoms_by_column, FT[blk], c)
+        for b in range(BLOCK):
+            best[b] = 0.0
+        for p in range(P):
+            cp = c[p]
+            for b in range(BLOCK):
+                best[b] = max(best[b], abs(cp[b]))
+        start = blk * BLOCK
+        nrm = norms2[blk]
+        for b in range(min(BLOCK, n - start)):
+            i = start + b
+            r2 = 0.0
             for t in range(d):
-                acc += X[i, t] * atoms[p, t]
-            best = max(best, abs(acc))
-        idx[m] = i
-        score[m] = r2
-        coherence[m] = best / np.sqrt(norms2[i])
-        m += 1
+                r2 += R[i, t] * R[i, t]
+            if not r2 > 1e-10 * nrm[b]:
+                continue
+            idx[m] = i
+            score[m] = r2
+            coherence[m] = best[b] / np.sqrt(nrm[b])
+            m += 1
     return idx[:m], score[:m], coherence[:m]
 
 
@@ -895,18 +997,21 @@ def _replace_atoms(
     coef: np.ndarray,
     R: np.ndarray,
     rng: np.random.Generator,
+    panels: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> int:
     """Replace the flagged atoms by the worst-represented signals (normalised); returns how many changed.
 
     A candidate signal must be badly represented (squared residual above 1e-10 of its energy), not taken yet
     and not a near-duplicate of an atom kept or placed. When none is left, a near-duplicate atom gets a random
     unit vector from ``rng`` and an unused atom is left as it is. Signals using a replaced atom lose that
-    coefficient, and their residual grows accordingly.
+    coefficient, and their residual grows accordingly. ``panels`` are ``_prepare_signals(X)`` when the caller
+    has them.
     """
     # This runs in every iteration that flags an atom (with the paper's fixed 1000 iterations often every one:
     # an unused atom that nothing can replace), so the candidate filter is one compiled O(n d K) pass; the
     # pick is an argmax over the mask (the lowest index among equal residuals, as a stable sort would give).
-    bad, score, coherence = _replacement_candidates(X, norms2, R, np.ascontiguousarray(D[:, ~replace].T))
+    FT, norms2_panels = panels if panels is not None else _prepare_signals(X)
+    bad, score, coherence = _replacement_candidates(FT, norms2_panels, R, np.ascontiguousarray(D[:, ~replace].T))
     available = np.ones(bad.size, dtype=bool)
     used = coef != 0.0
     n_changed = 0
@@ -1042,7 +1147,7 @@ def ksvd(
             _ksvd_code_kernel(D, _gram(D), X, FT, norms2, T, support, coef, R, n_tasks)
             replace = _ksvd_update_kernel(D, support, coef, R, users, slots, E, x)
             if replace.any():
-                replaced[it] = _replace_atoms(D, replace, X, flat_norms2, support, coef, R, rng)
+                replaced[it] = _replace_atoms(D, replace, X, flat_norms2, support, coef, R, rng, (FT, norms2))
             errors[it] = _mean_squared_rows(R)
             if it > 0:
                 prev = errors[it - 1]

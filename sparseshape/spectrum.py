@@ -142,9 +142,11 @@ def _solve_unit(L: sp.csc_matrix, M: sp.csc_matrix, k: int) -> tuple[np.ndarray,
             raise SpectrumError(f"the dense eigen solve failed: {exc}") from exc
     # A fixed start vector makes ARPACK, and so every descriptor and dictionary, reproducible.
     start = np.random.default_rng(0).standard_normal(n)
-    # A wide Krylov space keeps every member of a (near-)degenerate eigenvalue cluster: with ARPACK's default
-    # 2k + 1, k = 10 on a sphere lost one of the five eigenvalues 6.
-    ncv = min(n - 1, max(2 * k + 1, k + 40))
+    # 40 Krylov vectors beyond k keep every member of a (near-)degenerate eigenvalue cluster: with ARPACK's
+    # default 2k + 1, k = 10 on a sphere lost one of the five eigenvalues 6. For large k, k + 40 is also
+    # faster than 2k + 1 (the orthogonalisation grows with ncv^2): 1.06 against 1.19 s for 110 eigenpairs of
+    # a 10k-vertex mesh, 2.7 against 3.1 s at 15k, with the same eigenpairs to 1e-14.
+    ncv = min(n - 1, k + 40)
     last_error: Exception | None = None
     for sigma in SHIFTS:
         try:

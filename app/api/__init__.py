@@ -1,1 +1,1 @@
-"""HTTP routers, one per resource, plus their dependencies, schemas and the query process pool."""
+"""HTTP routers, one per resource, plus their dependencies, schemas, the query process pool and the scorer."""

@@ -1,20 +1,31 @@
-"""The bounded process pool that runs the numeric core for the API, so the event loop never computes.
+"""Where the API computes: a bounded pool of child processes that parse and describe meshes, and a scorer
+that scores queries in the API process itself, so the event loop never computes.
 
-Functions below run in spawned child processes with one BLAS/numba thread each. They take and return plain
-picklable values. This module imports nothing heavy at the top: the child sets its thread limits first.
+Describing (parse, clean, spectrum, I-HKS) runs in spawned children with one BLAS/numba thread each: it is
+single-threaded work with native pools that would fight each other across processes. The children return only
+the query's descriptors (``describe_upload``), never receive the dictionaries: pickling the (S, 10, 12) index to
+a child on every query cost 46 MB at 100k shapes. Scoring runs in the request's thread (FastAPI runs the sync
+routes in its threadpool) with numba's parallel kernel, which releases the GIL (``nogil``) and uses all of
+numba's threads; ``Scorer`` lets one call run at a time. This module imports nothing heavy at the top: a child
+sets its thread limits first.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
+import logging
 import multiprocessing
 import os
 import threading
 import time
+from collections.abc import Iterator
 from concurrent.futures.process import BrokenProcessPool
+from contextlib import contextmanager
 from typing import Any
 
 from app.errors import ServiceUnavailable
+
+log = logging.getLogger("sparseshape.api")
 
 
 def _init_child() -> None:
@@ -37,18 +48,10 @@ def _exit_with_parent(parent: int) -> None:
 
 
 def _warm_up() -> bool:
-    """Import the core and load (or compile) its numba kernels once, off the request path."""
+    """Import the core (numpy, scipy, trimesh, numba) once, off the request path; describing compiles nothing."""
     try:
-        import numpy as np
-
-        from sparseshape import score_many
-
-        rng = np.random.default_rng(0)
-        dictionaries = rng.standard_normal((2, 10, 12)).astype(np.float32)
-        dictionaries /= np.linalg.norm(dictionaries, axis=1, keepdims=True)
-        descriptors = rng.random((16, 10)).astype(np.float32)
-        score_many(dictionaries, descriptors, 2)
-    except Exception:  # a failed warm-up only costs the first query its compile time
+        import sparseshape  # noqa: F401
+    except Exception:  # a failed warm-up only costs the first query its imports
         return False
     return True
 
@@ -106,22 +109,99 @@ class QueryPool:
         executor.shutdown(wait=True)
 
 
+class Scorer:
+    """Scores queries in the API process, one call at a time.
+
+    The kernel releases the GIL and already uses all of numba's threads, so a second concurrent call would gain
+    nothing, and numba's workqueue threading layer (used where OpenMP/TBB are missing) is not thread-safe. A
+    caller waits at most ``timeout_s`` for its turn, then gets 503; beyond ``max_waiting`` callers already
+    waiting, at once (each waiter holds one of the server's request threads, which uploads need too).
+    """
+
+    def __init__(self, timeout_s: float, max_waiting: int = 16) -> None:
+        self.timeout_s = timeout_s
+        self._lock = threading.Lock()
+        self._waiting = threading.BoundedSemaphore(max_waiting)
+
+    @contextmanager
+    def _turn(self) -> Iterator[None]:
+        if not self._waiting.acquire(blocking=False):
+            raise ServiceUnavailable("too many searches are waiting to be scored; try again shortly")
+        try:
+            acquired = self._lock.acquire(timeout=self.timeout_s)
+        finally:
+            self._waiting.release()
+        if not acquired:
+            raise ServiceUnavailable(f"the scorer was busy for {self.timeout_s:.0f} s; try again shortly")
+        try:
+            yield
+        finally:
+            self._lock.release()
+
+    def score(self, dictionaries: Any, descriptors: Any, sparsity: int) -> tuple[Any, float]:
+        """Distances (S,) float64 of the query to each dictionary (paper eq. 9), and the seconds scoring took."""
+        import numpy as np
+
+        from sparseshape import score_many
+
+        with self._turn():
+            started = time.perf_counter()
+            if len(dictionaries):
+                distances = np.asarray(score_many(dictionaries, descriptors, sparsity), dtype=np.float64)
+            else:
+                distances = np.zeros(0)
+            return distances, time.perf_counter() - started
+
+    def errors(self, dictionary: Any, descriptors: Any, sparsity: int) -> Any:
+        """Per-descriptor reconstruction errors (n,) under one dictionary (paper eq. 8), for explain."""
+        from sparseshape import reconstruction_errors
+
+        with self._turn():
+            return reconstruction_errors(dictionary, descriptors, sparsity)
+
+    def warm_up_in_background(self) -> threading.Thread:
+        """Load (from numba's cache) or compile the scoring kernels in a daemon thread, not blocking startup, so
+        that the first query does not pay for it."""
+        thread = threading.Thread(target=self._warm_up, name="scorer-warm-up", daemon=True)
+        thread.start()
+        return thread
+
+    def _warm_up(self) -> None:
+        try:
+            import numpy as np
+
+            rng = np.random.default_rng(0)
+            dictionaries = rng.standard_normal((2, 10, 12)).astype(np.float32)
+            dictionaries /= np.linalg.norm(dictionaries, axis=1, keepdims=True)
+            descriptors = rng.random((16, 10)).astype(np.float32)
+            self.score(dictionaries, descriptors, 2)  # the index is float32; explain's single dictionary too
+            self.errors(dictionaries[0], descriptors, 2)
+        except Exception:  # a failed warm-up only costs the first query its compile time
+            log.warning("scorer warm-up failed", exc_info=True)
+
+
 # ---- functions executed in the children --------------------------------------------------------------------
 
 
-def validate_mesh(data: bytes, fmt: str, limits: Any = None) -> dict[str, int]:
-    """Parse and clean an upload (raises ``InvalidMeshError``, or ``PayloadTooLarge`` past ``limits``).
-
-    ``limits`` (``MeshLimits``) are checked on the parsed counts (the cleaning report's input sizes; merged
-    vertices for STL, which repeats every corner) -- the header was checked before parsing.
-    """
+def _load_checked(data: bytes, fmt: str, limits: Any) -> Any:
+    """Parse and clean an upload; ``limits`` (``MeshLimits``) are checked on the parsed counts (the cleaning
+    report's input sizes; merged vertices for STL, which repeats every corner) -- the header was checked before
+    parsing."""
     from app.mesh_limits import check_counts
-    from sparseshape import InvalidMeshError, load_mesh, pipeline
+    from sparseshape import load_mesh
 
     mesh = load_mesh(data, fmt)
     if limits is not None:
         parsed_vertices = mesh.n_vertices if fmt == "stl" else mesh.report.input_vertices
         check_counts(parsed_vertices, mesh.report.input_faces, limits, stage="after parsing")
+    return mesh
+
+
+def validate_mesh(data: bytes, fmt: str, limits: Any = None) -> dict[str, int]:
+    """Parse and clean an upload (raises ``InvalidMeshError``, or ``PayloadTooLarge`` past ``limits``)."""
+    from sparseshape import InvalidMeshError, pipeline
+
+    mesh = _load_checked(data, fmt, limits)
     minimum = getattr(pipeline, "MIN_VERTICES", 20)
     if mesh.n_vertices < minimum:  # describe would refuse it; say so now rather than from a worker
         raise InvalidMeshError(
@@ -139,59 +219,35 @@ def clean_mesh_arrays(data: bytes, fmt: str) -> tuple[Any, Any]:
     return np.asarray(mesh.vertices, dtype=np.float32), np.asarray(mesh.faces, dtype=np.int32)
 
 
-def search_upload(
-    data: bytes,
-    fmt: str,
-    params: Any,
-    dictionaries: Any,
-    explain_dictionary: Any | None,
-    limits: Any = None,
-) -> dict[str, Any]:
-    """Describe a query mesh, score it against ``dictionaries`` (S, d, K); optionally explain one."""
+def describe_upload(data: bytes, fmt: str, params: Any, limits: Any = None, want_mesh: bool = False) -> dict[str, Any]:
+    """Parse, check and describe a query mesh; the API process scores it (see the module docstring).
+
+    Returns ``descriptors`` (n, d), ``query`` (the response's query info), ``describe_s``, ``kept_vertices``
+    (the vertex of each descriptor) and, with ``want_mesh`` (explain), the cleaned ``vertices`` (rounded to
+    6 decimals) and ``faces``.
+    """
     import numpy as np
 
-    from app.mesh_limits import check_counts
-    from sparseshape import describe_query, load_mesh, reconstruction_errors
+    from sparseshape import describe_query
 
     started = time.perf_counter()
-    mesh = load_mesh(data, fmt)
-    if limits is not None:
-        parsed_vertices = mesh.n_vertices if fmt == "stl" else mesh.report.input_vertices
-        check_counts(parsed_vertices, mesh.report.input_faces, limits, stage="after parsing")
+    mesh = _load_checked(data, fmt, limits)
     query = describe_query(mesh, params)
-    describe_s = time.perf_counter() - started
-    result = score_descriptors(query.descriptors, params, dictionaries)
-    result["describe_s"] = describe_s
-    result["query"] = {
-        "vertices": int(query.n_vertices),
-        "faces": int(query.n_faces),
-        "descriptors": int(query.descriptors.shape[0]),
-        "boundary_vertices_excluded": int(query.boundary_vertices_excluded),
-        "components_removed": int(query.components_removed),
-        "area": float(query.area),
-        "timings": {k: round(float(v), 4) for k, v in query.timings.items()},
+    result: dict[str, Any] = {
+        "descriptors": query.descriptors,
+        "describe_s": time.perf_counter() - started,
+        "kept_vertices": np.asarray(query.kept_vertices),
+        "query": {
+            "vertices": int(query.n_vertices),
+            "faces": int(query.n_faces),
+            "descriptors": int(query.descriptors.shape[0]),
+            "boundary_vertices_excluded": int(query.boundary_vertices_excluded),
+            "components_removed": int(query.components_removed),
+            "area": float(query.area),
+            "timings": {k: round(float(v), 4) for k, v in query.timings.items()},
+        },
     }
-    if explain_dictionary is not None:
-        errors = reconstruction_errors(explain_dictionary, query.descriptors, params.sparsity)
-        vertex_error = np.full(int(query.n_vertices), np.nan)
-        vertex_error[np.asarray(query.kept_vertices)] = errors
-        result["explain"] = {
-            "vertices": np.round(np.asarray(mesh.vertices, dtype=np.float64), 6).tolist(),
-            "faces": np.asarray(mesh.faces).tolist(),
-            "vertex_error": [None if np.isnan(e) else float(e) for e in vertex_error],
-        }
+    if want_mesh:
+        result["vertices"] = np.round(np.asarray(mesh.vertices, dtype=np.float64), 6)
+        result["faces"] = np.asarray(mesh.faces)
     return result
-
-
-def score_descriptors(descriptors: Any, params: Any, dictionaries: Any) -> dict[str, Any]:
-    """Mean sparse reconstruction error of ``descriptors`` under each dictionary (paper eq. 9)."""
-    import numpy as np
-
-    from sparseshape import score_many
-
-    started = time.perf_counter()
-    if len(dictionaries):
-        distances = np.asarray(score_many(dictionaries, descriptors, params.sparsity), dtype=np.float64)
-    else:
-        distances = np.zeros(0)
-    return {"distances": distances, "score_s": time.perf_counter() - started}

@@ -11,7 +11,7 @@ from fastapi import Depends, Path, Request
 from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.api.compute import QueryPool
+from app.api.compute import QueryPool, Scorer
 from app.api.schemas import ErrorBody
 from app.errors import Forbidden, Unauthorized
 from app.settings import Settings
@@ -37,6 +37,7 @@ class Services:
     blobs: BlobStore
     index: ShapeIndex
     pool: QueryPool
+    scorer: Scorer
 
 
 def get_services(request: Request) -> Services:

@@ -63,12 +63,26 @@ def search(
         if position is None:
             raise NotFound(f"shape {explain} is not searchable (unknown, not ready, or other parameters)")
         explain_dictionary = full.dictionaries[position]
-    result = services.pool.run(
-        compute.search_upload, data, fmt, services.params, candidates.dictionaries, explain_dictionary, limits
+    described = services.pool.run(
+        compute.describe_upload, data, fmt, services.params, limits, explain_dictionary is not None
     )
-    response = _respond(services, candidates, result, k, result["query"], started)
+    descriptors = described["descriptors"]
+    distances, score_s = services.scorer.score(candidates.dictionaries, descriptors, services.params.sparsity)
+    explained = None
     if explain is not None:
-        response.explain = Explain(shape_id=explain, **result["explain"])
+        errors = services.scorer.errors(explain_dictionary, descriptors, services.params.sparsity)
+        vertex_error = np.full(described["query"]["vertices"], np.nan)
+        vertex_error[described["kept_vertices"]] = errors
+        explained = Explain(
+            shape_id=explain,
+            vertices=described["vertices"].tolist(),
+            faces=described["faces"].tolist(),
+            vertex_error=[None if np.isnan(e) else float(e) for e in vertex_error],
+        )
+    response = _respond(
+        services, candidates, distances, described["describe_s"], score_s, k, described["query"], started
+    )
+    response.explain = explained
     return response
 
 
@@ -97,9 +111,7 @@ def similar(
     descriptors = services.blobs.get_arrays(shape.descriptors_key)["descriptors"]
     session.close()
     candidates = services.index.refresh().select(label=label or None, exclude_id=shape_id)
-    result = services.pool.run(
-        compute.score_descriptors, descriptors, services.params, candidates.dictionaries
-    )
+    distances, score_s = services.scorer.score(candidates.dictionaries, descriptors, services.params.sparsity)
     query = {
         "shape_id": shape.id,
         "vertices": shape.n_vertices,
@@ -109,19 +121,19 @@ def similar(
         "components_removed": shape.components_removed,
         "area": shape.area,
     }
-    result["describe_s"] = 0.0
-    return _respond(services, candidates, result, k, query, started)
+    return _respond(services, candidates, distances, 0.0, score_s, k, query, started)
 
 
 def _respond(
     services: Services,
     candidates: IndexSnapshot,
-    result: dict[str, Any],
+    distances: np.ndarray,
+    describe_s: float,
+    score_s: float,
     k: int,
     query: dict[str, Any],
     started: float,
 ) -> SearchResponse:
-    distances = np.asarray(result["distances"], dtype=np.float64)
     # a shape deleted while the query was computed must not come back
     alive = np.isin(candidates.ids, services.index.snapshot().ids)
     if not alive.all():
@@ -146,8 +158,8 @@ def _respond(
         database_size=candidates.size,
         params_version=services.params.version,
         timing_ms={
-            "describe": round(result["describe_s"] * 1000, 2),
-            "score": round(result["score_s"] * 1000, 2),
+            "describe": round(describe_s * 1000, 2),
+            "score": round(score_s * 1000, 2),
             "total": round((time.perf_counter() - started) * 1000, 2),
         },
     )
