@@ -1,14 +1,16 @@
 """`python -m bench.ingest`: ingestion per stage, worker scaling with and without thread pinning, search over HTTP.
 
-1. Per-stage seconds of `describe` (load+clean, Laplacian, eigenpairs, I-HKS, K-SVD with the paper's fixed 1,000
-   iterations) for ~5k/10k/15k/30k-vertex meshes (`bench.meshes.mesh_of_size`), on one core (BLAS and numba
-   pinned to one thread).
+1. Per-stage seconds of `describe` (load+clean, Laplacian, eigenpairs, I-HKS, K-SVD) for ~5k/10k/15k/30k-vertex
+   meshes (`bench.meshes.mesh_of_size`), on one core (BLAS and numba pinned to one thread), under each preset:
+   `paper` (K-SVD's fixed 1,000 iterations) and `robust` (the service's default: hole capping, 50 iterations).
 2. Throughput (shapes/minute) of 1 and 2 worker processes describing a batch, with the native thread pools pinned
    to one thread per process (what `workers.threads` does) and not pinned (library defaults).
 3. `POST /v1/search` over HTTP on localhost: a ~10k-vertex query against 1,200 ready shapes inserted directly
-   into a temporary SQLite database (synthetic dictionaries), uvicorn started as in tests/conftest.py.
+   into a temporary SQLite database (synthetic dictionaries), uvicorn started as in tests/conftest.py, under the
+   service's default preset.
 
-    python -m bench.ingest [--sizes 5000 10000 15000 30000] [--batch 4] [--batch-size 5000] [--skip-http]
+    python -m bench.ingest [--sizes 5000 10000 15000 30000] [--presets paper robust] [--batch 4]
+                           [--batch-size 5000] [--skip-scaling] [--skip-http]
 """
 
 from __future__ import annotations
@@ -37,31 +39,32 @@ THREAD_VARIABLES = (
 # ---- 1. stages -------------------------------------------------------------------------------------------
 
 
-def stage_rows(sizes: list[int], repeats: int) -> list[dict]:
+def stage_rows(sizes: list[int], repeats: int, presets: list[str]) -> list[dict]:
     import numba
     from threadpoolctl import threadpool_limits
 
     from bench.meshes import mesh_of_size
-    from sparseshape import describe, load_mesh
+    from sparseshape import PRESETS, describe, load_mesh
 
     rows = []
     with threadpool_limits(1):
         numba.set_num_threads(1)
-        describe(load_mesh(mesh_of_size(600).export(file_type="ply"), "ply"))  # compile / load the kernels
-        for size in sizes:
+        for preset in presets:  # compile / load the kernels of every path (capping too)
+            describe(load_mesh(mesh_of_size(600).export(file_type="ply"), "ply"), PRESETS[preset])
+        for size, preset in ((size, preset) for size in sizes for preset in presets):
             data = mesh_of_size(size).export(file_type="ply")
             runs = []
             for _ in range(repeats):
                 started, cpu = time.perf_counter(), time.process_time()
                 mesh = load_mesh(data, "ply")
                 load_s = time.perf_counter() - started
-                described = describe(mesh)
+                described = describe(mesh, PRESETS[preset])
                 total = time.perf_counter() - started
                 # CPU seconds of this (single-threaded) process: what one free core would take, when other
                 # processes share the cores and stretch the wall clock
                 runs.append({"load+clean": load_s, **described.timings, "total": total,
                              "cpu_total": time.process_time() - cpu})
-            row = {"vertices": described.n_vertices, "n_descriptors": described.n_descriptors,
+            row = {"preset": preset, "vertices": described.n_vertices, "n_descriptors": described.n_descriptors,
                    "ksvd_iterations": described.ksvd_iterations, "repeats": repeats}
             row.update({k: statistics.median(r[k] for r in runs) for k in runs[0]})
             rows.append(row)
@@ -215,6 +218,7 @@ def http_rows(n_shapes: int, query_vertices: int, repeats: int) -> list[dict]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", type=int, nargs="*", default=[5000, 10_000, 15_000, 30_000])
+    parser.add_argument("--presets", nargs="*", default=["paper", "robust"], help="default: paper robust")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--batch", type=int, default=4, help="meshes per scaling run")
     parser.add_argument("--batch-size", type=int, default=5000, help="vertices per batch mesh")
@@ -229,7 +233,7 @@ def main() -> None:
         return
     load_start = os.getloadavg()[0]
     result: dict = {"nproc": os.cpu_count(), "load_1min": load_start}
-    result["stages"] = stage_rows(args.sizes, args.repeats) if args.sizes else []
+    result["stages"] = stage_rows(args.sizes, args.repeats, args.presets) if args.sizes else []
     result["scaling"] = [] if args.skip_scaling else scaling_rows(args.batch, args.batch_size)
     result["http"] = [] if args.skip_http else http_rows(args.http_shapes, 10_000, args.repeats)
     result["load_1min_end"] = os.getloadavg()[0]
@@ -239,9 +243,11 @@ def main() -> None:
     print(f"# bench.ingest: {result['nproc']} CPUs, load {load_start:.1f} -> {result['load_1min_end']:.1f}")
     if result["stages"]:
         keys = ["load+clean", "laplacian", "eigenpairs", "descriptors", "ksvd", "total", "cpu_total"]
-        print(f"{'vertices':>8} {'desc':>6} " + " ".join(f"{k:>11}" for k in keys) + "   (median s, 1 thread)")
+        print(f"{'preset':>7} {'vertices':>8} {'desc':>6} {'iters':>5} " + " ".join(f"{k:>11}" for k in keys)
+              + "   (median s, 1 thread)")
         for r in result["stages"]:
-            print(f"{r['vertices']:>8} {r['n_descriptors']:>6} " + " ".join(f"{r.get(k, 0.0):>11.3f}" for k in keys))
+            print(f"{r['preset']:>7} {r['vertices']:>8} {r['n_descriptors']:>6} {r['ksvd_iterations']:>5} "
+                  + " ".join(f"{r.get(k, 0.0):>11.3f}" for k in keys))
     for r in result["scaling"]:
         print(f"pinned={r['pinned']!s:<5} processes={r['processes']} batch={r['batch']}x{r['vertices']}: "
               f"{r['seconds']:.2f} s, {r['shapes_per_min']:.1f} shapes/min, "
