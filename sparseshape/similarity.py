@@ -118,11 +118,12 @@ def score_many(dictionaries: np.ndarray, descriptors: np.ndarray, sparsity: int 
 
     Notes
     -----
-    One compiled pass, parallel over (dictionary, block of 128 descriptors) pairs. Each dictionary's Gram
-    matrix is computed once; each descriptor is coded by greedy Batch-OMP (Rubinstein, Zibulevsky, Elad 2008)
-    on the Gram matrix and its correlations, never forming an (S, K, n) array nor copying the dictionaries:
-    extra memory is O(n d + S n / 128) (the descriptor panels and the per-block sums), whatever S. Calls with
-    ``S * n < sparse.SERIAL_BELOW`` run on the calling thread (see there why).
+    One compiled pass, parallel over dictionaries (or, for fewer dictionaries than tasks, over (dictionary,
+    block of 128 descriptors) pairs). Each dictionary's Gram matrix is computed once; each descriptor is coded
+    by greedy Batch-OMP (Rubinstein, Zibulevsky, Elad 2008) on the Gram matrix and its correlations, never
+    forming an (S, K, n) array nor copying the dictionaries: extra memory is O(n d + S) (the descriptor panels
+    and the sums). The sums run in a fixed order, so the result does not depend on the thread count. Calls
+    with ``S * n < sparse.SERIAL_BELOW`` run on the calling thread (see there why).
     """
     Ds = _validate_dictionaries(dictionaries)
     X = _validate_descriptors(descriptors, Ds.shape[1])
@@ -134,5 +135,5 @@ def score_many(dictionaries: np.ndarray, descriptors: np.ndarray, sparsity: int 
     stack = np.ascontiguousarray(Ds)
     no_grams = np.empty((0, stack.shape[2], stack.shape[2]))
     with _parallelism(Ds.shape[0] * X.shape[0]) as n_tasks:
-        partial = _score_kernel(stack, no_grams, FT, norms2, X.shape[0], T, np.empty(0), n_tasks)
-    return partial.sum(axis=1) / X.shape[0]
+        totals = _score_kernel(stack, no_grams, FT, norms2, X.shape[0], T, np.empty(0), n_tasks)
+    return totals / X.shape[0]

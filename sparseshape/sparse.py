@@ -601,7 +601,12 @@ def _grams(dictionaries, n_tasks):  # pragma: no cover - compiled
 
 @njit(parallel=True, nogil=True, cache=True, error_model="numpy")
 def _score_kernel(D64, G, FT, norms2, n, T, errors, n_tasks):  # pragma: no cover - compiled
-    """Greedy-OMP error sums per (dictionary, descriptor block), (S, n_blocks): one pass, no (S, K, n).
+    """Greedy-OMP error sums per dictionary, (S,): one pass, no (S, K, n).
+
+    Each sum runs over the descriptor blocks in order, each block's over its lanes in order, whichever thread
+    computed what: the bytes do not depend on the thread count. With S >= n_tasks a task takes whole
+    dictionaries (extra memory O(S)); with fewer dictionaries than tasks it takes (dictionary, block) items and
+    the per-block sums are added up afterwards (O(S n / BLOCK), small since S is).
 
     With S = 1 and ``errors`` of shape (n,), the per-signal errors are written there too. ``D64`` may be float32
     (each entry is widened exactly to float64 where it is used, so the result is the same bytes as for a
@@ -613,8 +618,11 @@ def _score_kernel(D64, G, FT, norms2, n, T, errors, n_tasks):  # pragma: no cove
     """
     S, d, K = D64.shape
     n_blocks = FT.shape[0]
-    n_items = S * n_blocks
-    partial = np.empty((S, n_blocks))
+    whole = S >= n_tasks
+    n_items = S if whole else S * n_blocks
+    blocks_per_item = n_blocks if whole else 1
+    totals = np.zeros(S)
+    partial = np.empty((0 if whole else S, n_blocks))
     per_signal = errors.shape[0] == n and S == 1
     own_grams = G.shape[0] == 0
     n_tasks = min(n_items, n_tasks)
@@ -625,28 +633,35 @@ def _score_kernel(D64, G, FT, norms2, n, T, errors, n_tasks):  # pragma: no cove
         Gs = np.empty((K, K))
         current = -1
         for item in range(lo, hi):
-            s = item // n_blocks
-            blk = item - s * n_blocks
-            start = blk * BLOCK
-            nb = min(BLOCK, n - start)
+            s = item if whole else item // n_blocks
+            first = 0 if whole else item - s * n_blocks
             if own_grams:
                 if s != current:  # a task's items run through the dictionaries in order: one Gram each
                     Gs = _gram(D64[s])
                     current = s
             else:
                 Gs = G[s]
-            if T == 2:
-                _errors_block_t2(D64[s], Gs, FT[blk], norms2[blk], ws)
-            else:
-                _omp_block(D64[s], Gs, FT[blk], norms2[blk], T, ws, False)
-            acc = 0.0
-            for b in range(nb):
-                acc += err[b]
-            partial[s, blk] = acc
-            if per_signal:
+            for blk in range(first, first + blocks_per_item):
+                start = blk * BLOCK
+                nb = min(BLOCK, n - start)
+                if T == 2:
+                    _errors_block_t2(D64[s], Gs, FT[blk], norms2[blk], ws)
+                else:
+                    _omp_block(D64[s], Gs, FT[blk], norms2[blk], T, ws, False)
+                acc = 0.0
                 for b in range(nb):
-                    errors[start + b] = err[b]
-    return partial
+                    acc += err[b]
+                if whole:
+                    totals[s] += acc
+                else:
+                    partial[s, blk] = acc
+                if per_signal:
+                    for b in range(nb):
+                        errors[start + b] = err[b]
+    for s in range(partial.shape[0]):
+        for blk in range(n_blocks):
+            totals[s] += partial[s, blk]
+    return totals
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -62,7 +62,8 @@ def test_score_many_threaded_path_gives_the_same_bytes(monkeypatch):
     X = positive_unit_rows(rng, 2000)
     serial = score_many(Ds, X, 2)
     monkeypatch.setattr(sparse, "SERIAL_BELOW", 0)
-    assert score_many(Ds, X, 2).tobytes() == serial.tobytes()
+    assert score_many(Ds, X, 2).tobytes() == serial.tobytes()  # tasks over whole dictionaries
+    assert score_many(Ds[:3], X, 2).tobytes() == serial[:3].tobytes()  # fewer dictionaries than tasks
     assert distance(Ds[7], X, 2) == serial[7]
 
 
