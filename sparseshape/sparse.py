@@ -421,94 +421,6 @@ def _omp_block(D, G, F, norms2, T, ws, want_codes):  # pragma: no cover - compil
 
 
 @njit(cache=True, error_model="numpy")
-def _errors_block_t2(D, G, F, norms2, ws):  # pragma: no cover - compiled
-    """``_omp_block`` for T = 2 without codes (score_many's hot loop): the same operations in the same order,
-    so the same bytes, with the atoms' squared norms read from G instead of the per-lane ``delta`` panel and
-    the first selection fused into the correlation pass (two atoms at a time, while their rows are in cache).
-    """
-    c, _, _, _, _, _, err, best, bi, invl, z1, wrow, bi2 = ws
-    d, K = D.shape
-    d4 = d - d % 4
-    for b in range(BLOCK):
-        best[b] = -1.0
-        bi[b] = -1
-    for k0 in range(0, K, 2):
-        k1 = min(k0 + 2, K)
-        if k1 - k0 == 2:
-            c0 = c[k0]
-            c1 = c[k0 + 1]
-            for b in range(BLOCK):
-                c0[b] = 0.0
-            for b in range(BLOCK):
-                c1[b] = 0.0
-            for t in range(0, d4, 4):
-                a0, a1, a2, a3 = D[t, k0], D[t + 1, k0], D[t + 2, k0], D[t + 3, k0]
-                e0, e1, e2, e3 = D[t, k0 + 1], D[t + 1, k0 + 1], D[t + 2, k0 + 1], D[t + 3, k0 + 1]
-                f0, f1, f2, f3 = F[t], F[t + 1], F[t + 2], F[t + 3]
-                for b in range(BLOCK):
-                    x0, x1, x2, x3 = f0[b], f1[b], f2[b], f3[b]
-                    c0[b] = c0[b] + a0 * x0 + a1 * x1 + a2 * x2 + a3 * x3
-                    c1[b] = c1[b] + e0 * x0 + e1 * x1 + e2 * x2 + e3 * x3
-            for t in range(d4, d):
-                a, e = D[t, k0], D[t, k0 + 1]
-                ft = F[t]
-                for b in range(BLOCK):
-                    c0[b] += a * ft[b]
-                    c1[b] += e * ft[b]
-        else:
-            ck = c[k0]
-            for b in range(BLOCK):
-                ck[b] = 0.0
-            for t in range(d):
-                a = D[t, k0]
-                ft = F[t]
-                for b in range(BLOCK):
-                    ck[b] += a * ft[b]
-        for k in range(k0, k1):  # _select's rule: delta = G[k, k] before the first step
-            if not G[k, k] > DEPENDENCE_TOL * G[k, k]:
-                continue
-            ck = c[k]
-            for b in range(BLOCK):
-                v = abs(ck[b])
-                take = v > best[b]
-                best[b] = v if take else best[b]
-                bi[b] = k if take else bi[b]
-    # _take_step for s = 0
-    for b in range(BLOCK):
-        invl[b] = 1.0 / np.sqrt(G[max(bi[b], 0), max(bi[b], 0)]) if bi[b] >= 0 else 0.0
-    for b in range(BLOCK):
-        z1[b] = c[max(bi[b], 0), b] * invl[b]
-    for b in range(BLOCK):
-        err[b] = norms2[b] - z1[b] * z1[b]
-    # _update_select_gain_first
-    for b in range(BLOCK):
-        best[b] = -1.0
-        bi2[b] = -1
-    for k in range(K):
-        gkk = G[k, k]
-        tk = DEPENDENCE_TOL * gkk
-        ck = c[k]
-        gk = G[k]
-        for b in range(BLOCK):
-            wrow[b] = gk[max(bi[b], 0)] * invl[b]
-        for b in range(BLOCK):
-            wk = wrow[b]
-            cv = ck[b] - z1[b] * wk
-            dv = gkk - wk * wk if bi[b] != k else -1.0
-            v = abs(cv) if dv > tk else -1.0
-            take = v > best[b]
-            best[b] = v if take else best[b]
-            bi2[b] = k if take else bi2[b]
-    for b in range(BLOCK):
-        k = max(bi2[b], 0)
-        wk = G[max(bi[b], 0), k] * invl[b]
-        dv = G[k, k] - wk * wk
-        err[b] -= best[b] * best[b] / dv if bi2[b] >= 0 else 0.0
-    for b in range(BLOCK):
-        err[b] = max(err[b], 0.0)
-
-
-@njit(cache=True, error_model="numpy")
 def _back_substitute(ws, T, b, coef):  # pragma: no cover - compiled
     """Coefficients on the selected atoms of lane b: solve R g = z."""
     z = ws[4]
@@ -644,10 +556,7 @@ def _score_kernel(D64, G, FT, norms2, n, T, errors, n_tasks):  # pragma: no cove
             for blk in range(first, first + blocks_per_item):
                 start = blk * BLOCK
                 nb = min(BLOCK, n - start)
-                if T == 2:
-                    _errors_block_t2(D64[s], Gs, FT[blk], norms2[blk], ws)
-                else:
-                    _omp_block(D64[s], Gs, FT[blk], norms2[blk], T, ws, False)
+                _omp_block(D64[s], Gs, FT[blk], norms2[blk], T, ws, False)
                 acc = 0.0
                 for b in range(nb):
                     acc += err[b]

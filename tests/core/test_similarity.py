@@ -1,6 +1,5 @@
 """Reconstruction errors, distance and score_many: agreement with each other and textbook OMP; validation."""
 
-import numba
 import numpy as np
 import pytest
 
@@ -122,37 +121,3 @@ def test_distance_and_errors_validate_their_inputs():
     with pytest.raises(ValueError, match="sparsity=3"):
         reconstruction_errors(D, np.ones((3, 10)), 3, exact=True)
 
-
-@numba.njit(cache=False)
-def _both_paths(D, FT, norms2):
-    G = sparse._gram(D)
-    ws = sparse._workspace(D.shape[1], 2)
-    general = np.empty(norms2.shape)
-    fast = np.empty(norms2.shape)
-    for blk in range(FT.shape[0]):
-        sparse._omp_block(D, G, FT[blk], norms2[blk], 2, ws, False)
-        general[blk] = ws[6]
-        sparse._errors_block_t2(D, G, FT[blk], norms2[blk], ws)
-        fast[blk] = ws[6]
-    return general, fast
-
-
-@pytest.mark.parametrize("seed", range(40))
-def test_t2_scoring_block_gives_the_general_blocks_bytes(seed):
-    """score_many's T = 2 block repeats Batch-OMP's operations in order: any drift is a bug, not rounding."""
-    rng = np.random.default_rng(seed)
-    d, K, n = int(rng.integers(1, 14)), int(rng.integers(1, 16)), int(rng.integers(1, 400))
-    D = rng.standard_normal((d, K))
-    if seed % 2:
-        D /= np.linalg.norm(D, axis=0)
-    if K > 2 and seed % 3 == 0:
-        D[:, 1] = D[:, 0]  # a dependent pair
-    if K > 3 and seed % 5 == 0:
-        D[:, 2] = 0.0  # an atom that can never be selected
-    X = np.abs(rng.standard_normal((n, d))) if seed % 4 else rng.standard_normal((n, d))
-    X[rng.random(n) < 0.1] = 0.0
-    if seed % 7 == 0:
-        X[: n // 2] = D[:, 0] * rng.random((n // 2, 1))  # exactly representable by one atom
-    FT, norms2 = sparse._prepare_signals(X)
-    general, fast = _both_paths(np.ascontiguousarray(D), FT, norms2)
-    assert general.tobytes() == fast.tobytes()
