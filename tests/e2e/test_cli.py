@@ -131,7 +131,7 @@ def test_client_round_trip(e2e_service, tmp_path: Path):
         )
         # OFF text rounds the coordinates, so near-tied distances may swap; the class still comes first
         assert by_bytes.matches[0].label == "pill"
-        assert len(by_bytes.matches) == len(by_arrays.matches)
+        assert len(by_bytes.matches) == len(by_arrays.matches) == min(3, by_arrays.database_size)
         assert len(by_bytes.explain["vertex_error"]) == len(by_bytes.explain["vertices"])
         similar = client.similar(shape.id, top_k=2)
         assert shape.id not in [m.shape_id for m in similar.matches]
