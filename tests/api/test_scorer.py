@@ -55,7 +55,9 @@ def test_scorer_runs_one_call_at_a_time(monkeypatch):
     assert len(results) == 3 and all(seconds >= 0.1 for _, seconds in results)
 
 
-def test_scorer_busy_past_the_timeout_is_503(monkeypatch):
+@pytest.fixture
+def blocked_scoring(monkeypatch):
+    """score_many replaced by a call that signals ``entered`` and waits for ``release``."""
     entered, release = threading.Event(), threading.Event()
 
     def blocking_score(dictionaries, descriptors, sparsity):
@@ -64,6 +66,12 @@ def test_scorer_busy_past_the_timeout_is_503(monkeypatch):
         return np.zeros(len(dictionaries))
 
     monkeypatch.setattr(sparseshape, "score_many", blocking_score)
+    yield entered, release
+    release.set()
+
+
+def test_scorer_busy_past_the_timeout_is_503(blocked_scoring):
+    entered, release = blocked_scoring
     scorer = Scorer(timeout_s=0.2)
     dictionaries, descriptors = _index(2, 16)
     holder = threading.Thread(target=scorer.score, args=(dictionaries, descriptors, 2))
@@ -81,15 +89,8 @@ def test_scorer_busy_past_the_timeout_is_503(monkeypatch):
     assert distances.shape == (2,)
 
 
-def test_scorer_refuses_callers_beyond_the_waiting_cap(monkeypatch):
-    entered, release = threading.Event(), threading.Event()
-
-    def blocking_score(dictionaries, descriptors, sparsity):
-        entered.set()
-        release.wait(10)
-        return np.zeros(len(dictionaries))
-
-    monkeypatch.setattr(sparseshape, "score_many", blocking_score)
+def test_scorer_refuses_callers_beyond_the_waiting_cap(blocked_scoring):
+    entered, release = blocked_scoring
     scorer = Scorer(timeout_s=10.0, max_waiting=1)
     dictionaries, descriptors = _index(2, 16)
     holder = threading.Thread(target=scorer.score, args=(dictionaries, descriptors, 2))
