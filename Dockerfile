@@ -10,14 +10,13 @@ RUN npm ci --no-audit --no-fund --silent \
        node_modules/three/examples/jsm/controls/OrbitControls.js /vendor/
 
 FROM python:3.11-slim
+# No image-wide thread pins: workers and the API's query children pin their own pools to one thread
+# (workers/threads.py), and the API process scores queries on all of numba's threads. Under a CPU quota, cap
+# that with NUMBA_NUM_THREADS on the api service.
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
     PIP_NO_CACHE_DIR=1 \
     SPARSESHAPE_DATA_DIR=/data \
-    OMP_NUM_THREADS=1 \
-    OPENBLAS_NUM_THREADS=1 \
-    MKL_NUM_THREADS=1 \
-    NUMBA_NUM_THREADS=1 \
     NUMBA_CACHE_DIR=/tmp/numba
 WORKDIR /app
 COPY pyproject.toml README.md* ./
