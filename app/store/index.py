@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime, timedelta
+from typing import Any
 
 import numpy as np
 from sqlalchemy import Engine, func, select
@@ -115,8 +117,10 @@ class ShapeIndex:
         return (Shape.status == ShapeStatus.READY) & (Shape.params_version == self.params_version)
 
     def _refresh_locked(self, session: Session) -> None:
+        # Core rows, not ORM ones: the ORM's per-row work was most of the time of a 100k-shape load
+        connection = session.connection()
         stats = select(func.count(), func.max(Shape.updated_at)).where(self._ready())
-        count, newest = session.execute(stats).one()
+        count, newest = connection.execute(stats).one()
         if count == self._count and newest == self._watermark:
             return
         snap = self._snapshot
@@ -136,30 +140,50 @@ class ShapeIndex:
                 (Dictionary.shape_id == Shape.id) & (Dictionary.params_version == self.params_version),
             )
             .where(self._ready())
+            .order_by(Shape.id)
         )
         if self._watermark is not None and snap.size:
             query = query.where(Shape.updated_at >= self._watermark - timedelta(seconds=1))
-        fresh = session.execute(query).all()
-        live_ids = np.array(session.scalars(select(Shape.id).where(self._ready())).all(), dtype=np.int64)
-        new_ids = np.array([r.id for r in fresh], dtype=np.int64)
-        keep = np.isin(snap.ids, live_ids) & ~np.isin(snap.ids, new_ids)
-        if fresh:
-            new_dicts = np.stack(
-                [np.frombuffer(r.data, dtype=np.float32).reshape(r.n_times, r.n_atoms) for r in fresh]
-            )
+        fresh = connection.execute(query).all()
+        new_ids = np.fromiter((r.id for r in fresh), dtype=np.int64, count=len(fresh))  # ascending
+        reread = np.isin(snap.ids, new_ids)  # held rows read again: the fresh copy replaces them
+        keep = ~reread
+        # Every ready shape is either held or re-read, so a count short of that means some shape stopped being
+        # ready (deleted, or re-described by another process): only then read all the ready ids (100k rows).
+        if int(keep.sum()) + new_ids.size != count:
+            live = connection.execute(select(Shape.id).where(self._ready())).scalars()
+            keep &= np.isin(snap.ids, np.fromiter(live, dtype=np.int64))
+        if snap.size == 0:  # the empty snapshot's (10, 12) is only a default: take the rows' own (d, K)
+            snap = empty_snapshot(*((fresh[0].n_times, fresh[0].n_atoms) if fresh else (10, 12)))
+        new_dicts = _dictionaries(fresh, snap.dictionaries.shape[1:])
+        labels = _objects([r.label for r in fresh])
+        names = _objects([r.name for r in fresh])
+        thumbnails = np.array([bool(r.thumbnail_key) for r in fresh], dtype=bool)
+        added = ~np.isin(new_ids, snap.ids)
+        if (keep | reread).all() and (snap.size == 0 or not added.any() or new_ids[added][0] > snap.ids[-1]):
+            # the usual case: nothing gone and new shapes above every held id (they become ready in id order):
+            # one copy, the re-read rows (the poll's overlap) overwritten in place, no reordering
+            at = np.searchsorted(snap.ids, new_ids[~added])
+            columns = []
+            for old, new in ((snap.ids, new_ids), (snap.dictionaries, new_dicts), (snap.labels, labels),
+                             (snap.names, names), (snap.thumbnails, thumbnails)):
+                if not old.size:  # the first load: no copy at all
+                    columns.append(new)
+                    continue
+                column = np.concatenate([old, new[added]])  # a new array: the old snapshot stays as it was
+                column[at] = new[~added]
+                columns.append(column)
+            self._snapshot = IndexSnapshot(*columns)
         else:
-            new_dicts = np.zeros((0,) + snap.dictionaries.shape[1:], dtype=np.float32)
-        ids = np.concatenate([snap.ids[keep], new_ids])
-        order = np.argsort(ids, kind="stable")
-        self._snapshot = IndexSnapshot(
-            ids[order],
-            np.ascontiguousarray(np.concatenate([snap.dictionaries[keep], new_dicts])[order]),
-            np.concatenate([snap.labels[keep], _objects([r.label for r in fresh])])[order],
-            np.concatenate([snap.names[keep], _objects([r.name for r in fresh])])[order],
-            np.concatenate(
-                [snap.thumbnails[keep], np.array([bool(r.thumbnail_key) for r in fresh], dtype=bool)]
-            )[order],
-        )
+            ids = np.concatenate([snap.ids[keep], new_ids])
+            order = np.argsort(ids, kind="stable")
+            self._snapshot = IndexSnapshot(
+                ids[order],
+                np.ascontiguousarray(np.concatenate([snap.dictionaries[keep], new_dicts])[order]),
+                np.concatenate([snap.labels[keep], labels])[order],
+                np.concatenate([snap.names[keep], names])[order],
+                np.concatenate([snap.thumbnails[keep], thumbnails])[order],
+            )
         self._count, self._watermark = count, newest
 
     def remove(self, shape_id: int) -> None:
@@ -171,6 +195,15 @@ class ShapeIndex:
                 return
             self._snapshot = snap.take(keep)
             self._count = -1  # force the next poll to re-read
+
+
+def _dictionaries(rows: Sequence[Any], shape: tuple[int, ...]) -> np.ndarray:
+    """(len(rows), d, K) float32 from the rows' blobs, (d, K) = ``shape``: one join and one copy; row by row
+    when a row has other dimensions (which then fails to join the index, as it should)."""
+    d, K = shape
+    if all(r.n_times == d and r.n_atoms == K and len(r.data) == 4 * d * K for r in rows):
+        return np.frombuffer(b"".join(r.data for r in rows), dtype=np.float32).reshape(len(rows), d, K)
+    return np.stack([np.frombuffer(r.data, dtype=np.float32).reshape(r.n_times, r.n_atoms) for r in rows])
 
 
 def _objects(values: list[object]) -> np.ndarray:

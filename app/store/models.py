@@ -60,6 +60,8 @@ class JobStatus(enum.StrEnum):
 
 class Shape(Base):
     __tablename__ = "shapes"
+    # the search index polls count and max(updated_at) of the ready shapes of one params version twice a second
+    __table_args__ = (Index("ix_shapes_status_params_version_updated_at", "status", "params_version", "updated_at"),)
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
     name: Mapped[str] = mapped_column(String(255))

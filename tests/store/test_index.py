@@ -1,5 +1,7 @@
 """Search index: incremental refresh from the database, removal at once, label mask, top-k with id ties."""
 
+from datetime import timedelta
+
 import numpy as np
 from sqlalchemy import update
 
@@ -64,4 +66,47 @@ def test_refresh_is_incremental_and_removal_immediate(settings):
         ShapeRepository(session).delete(session.get(Shape, a))  # deleted by someone else: found by the poll
     assert index.refresh().ids.tolist() == [c]
     np.testing.assert_array_equal(index.snapshot().dictionaries[0], np.full((10, 12), 4, dtype=np.float32))
+    engine.dispose()
+
+
+def test_refresh_replaces_redescribed_shapes_and_keeps_ids_sorted(settings):
+    engine = make_engine(settings)
+    writer = session_factory(engine, write=True)
+    index = ShapeIndex(engine, "v1", min_interval_s=0.0)
+    with transaction(writer) as session:
+        a = _ready_shape(session, 1, "cat")
+        b = _ready_shape(session, 2, "dog")
+        late = ShapeRepository(session).create_with_job(
+            name="late", label="cat", sha256=f"{99:064x}", filename="x.off", format="off", size_bytes=1,
+            file_key="0" * 64, metadata_={},
+        )[0].id
+    assert index.refresh().ids.tolist() == [a, b]
+
+    with transaction(writer) as session:  # a newer id becomes ready, then an older one
+        c = _ready_shape(session, 3, "cat")
+    assert index.refresh().ids.tolist() == [a, b, c]  # appended
+    with transaction(writer) as session:
+        # later than the others by more than the poll's 1 s overlap, so that only this row is re-read
+        session.execute(update(Shape).where(Shape.id == late).values(status="ready", params_version="v1",
+                                                                      updated_at=utcnow() + timedelta(seconds=10)))
+        ShapeRepository(session).put_dictionary(late, "v1", np.full((10, 12), 7, dtype=np.float32), 0.0)
+    snap = index.refresh()
+    assert snap.ids.tolist() == sorted([a, b, c, late])  # an id below the newest: merged in order
+
+    with transaction(writer) as session:  # re-described: a new dictionary, a new updated_at
+        ShapeRepository(session).put_dictionary(b, "v1", np.full((10, 12), 5, dtype=np.float32), 0.0)
+        session.execute(update(Shape).where(Shape.id == b).values(updated_at=utcnow() + timedelta(seconds=20)))
+    snap = index.refresh()
+    assert snap.ids.tolist() == sorted([a, b, c, late])  # replaced, not added twice
+    np.testing.assert_array_equal(snap.dictionaries[snap.position(b)], np.full((10, 12), 5, dtype=np.float32))
+    np.testing.assert_array_equal(snap.dictionaries[snap.position(late)], np.full((10, 12), 7, dtype=np.float32))
+
+    with transaction(writer) as session:  # no longer ready, not deleted: found by the count
+        session.execute(update(Shape).where(Shape.id == a).values(status="failed",
+                                                                   updated_at=utcnow() + timedelta(seconds=30)))
+    snap = index.refresh()
+    assert snap.ids.tolist() == sorted([b, c, late])
+    assert snap.dictionaries.flags.c_contiguous and snap.labels.tolist() == [
+        {b: "dog", c: "cat", late: "cat"}[i] for i in snap.ids.tolist()
+    ]
     engine.dispose()
