@@ -116,7 +116,7 @@ class ShapeIndex:
     def _ready(self):  # type: ignore[no-untyped-def]
         return (Shape.status == ShapeStatus.READY) & (Shape.params_version == self.params_version)
 
-    def _refresh_locked(self, session: Session) -> None:
+    def _refresh_locked(self, session: Session, reload: bool = False) -> None:
         # Core rows, not ORM ones: the ORM's per-row work was most of the time of a 100k-shape load
         connection = session.connection()
         stats = select(func.count(), func.max(Shape.updated_at)).where(self._ready())
@@ -153,6 +153,12 @@ class ShapeIndex:
         if int(keep.sum()) + new_ids.size != count:
             live = connection.execute(select(Shape.id).where(self._ready())).scalars()
             keep &= np.isin(snap.ids, np.fromiter(live, dtype=np.int64))
+            if int(keep.sum()) + new_ids.size < count and not reload:
+                # ready shapes neither held nor re-read: their updated_at is older than the watermark (a writer
+                # whose clock is more than the 1 s overlap behind ours). Read everything once.
+                self._snapshot, self._watermark, self._count = empty_snapshot(), None, -1
+                self._refresh_locked(session, reload=True)
+                return
         if snap.size == 0:  # the empty snapshot's (10, 12) is only a default: take the rows' own (d, K)
             snap = empty_snapshot(*((fresh[0].n_times, fresh[0].n_atoms) if fresh else (10, 12)))
         new_dicts = _dictionaries(fresh, snap.dictionaries.shape[1:])

@@ -110,3 +110,19 @@ def test_refresh_replaces_redescribed_shapes_and_keeps_ids_sorted(settings):
         {b: "dog", c: "cat", late: "cat"}[i] for i in snap.ids.tolist()
     ]
     engine.dispose()
+
+
+def test_a_shape_ready_with_an_old_timestamp_is_found(settings):
+    """A writer whose clock is behind: its row's updated_at is older than the index's watermark."""
+    engine = make_engine(settings)
+    writer = session_factory(engine, write=True)
+    index = ShapeIndex(engine, "v1", min_interval_s=0.0)
+    with transaction(writer) as session:
+        a = _ready_shape(session, 1, "cat")
+    assert index.refresh().ids.tolist() == [a]
+    with transaction(writer) as session:
+        b = _ready_shape(session, 2, "dog")
+        session.execute(update(Shape).where(Shape.id == b).values(updated_at=utcnow() - timedelta(minutes=5)))
+    assert index.refresh().ids.tolist() == [a, b]
+    assert index.refresh().ids.tolist() == [a, b]  # and the next poll is a quiet one again
+    engine.dispose()
