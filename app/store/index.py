@@ -15,7 +15,7 @@ from datetime import datetime, timedelta
 from typing import Any
 
 import numpy as np
-from sqlalchemy import Engine, func, select
+from sqlalchemy import Engine, Select, func, select
 from sqlalchemy.orm import Session
 
 from app.store.models import Dictionary, Shape, ShapeStatus
@@ -113,49 +113,47 @@ class ShapeIndex:
                 self._refresh_locked(session)
             return self._snapshot
 
-    def _ready(self):  # type: ignore[no-untyped-def]
-        return (Shape.status == ShapeStatus.READY) & (Shape.params_version == self.params_version)
+    def _searchable(self, *columns: Any) -> Select[Any]:
+        """``select(*columns)`` over the ready shapes of this params version, joined with their dictionaries."""
+        return (
+            select(*columns)
+            .join(
+                Dictionary,
+                (Dictionary.shape_id == Shape.id) & (Dictionary.params_version == self.params_version),
+            )
+            .where((Shape.status == ShapeStatus.READY) & (Shape.params_version == self.params_version))
+        )
 
     def _refresh_locked(self, session: Session, reload: bool = False) -> None:
         # Core rows, not ORM ones: the ORM's per-row work was most of the time of a 100k-shape load
         connection = session.connection()
-        stats = select(func.count(), func.max(Shape.updated_at)).where(self._ready())
+        # shapes only, no join: this runs twice a second (the join cost 10x as much on PostgreSQL at 100k shapes)
+        ready = (Shape.status == ShapeStatus.READY) & (Shape.params_version == self.params_version)
+        stats = select(func.count(), func.max(Shape.updated_at)).where(ready)
         count, newest = connection.execute(stats).one()
         if count == self._count and newest == self._watermark:
             return
         snap = self._snapshot
         # rows touched since the watermark (>=, and a small overlap: equal timestamps from another writer)
-        query = (
-            select(
-                Shape.id,
-                Shape.name,
-                Shape.label,
-                Shape.thumbnail_key,
-                Dictionary.data,
-                Dictionary.n_times,
-                Dictionary.n_atoms,
-            )
-            .join(
-                Dictionary,
-                (Dictionary.shape_id == Shape.id) & (Dictionary.params_version == self.params_version),
-            )
-            .where(self._ready())
-            .order_by(Shape.id)
-        )
+        query = self._searchable(
+            Shape.id, Shape.name, Shape.label, Shape.thumbnail_key, Dictionary.data, Dictionary.n_times,
+            Dictionary.n_atoms,
+        ).order_by(Shape.id)
         if self._watermark is not None and snap.size:
             query = query.where(Shape.updated_at >= self._watermark - timedelta(seconds=1))
         fresh = connection.execute(query).all()
         new_ids = np.fromiter((r.id for r in fresh), dtype=np.int64, count=len(fresh))  # ascending
         reread = np.isin(snap.ids, new_ids)  # held rows read again: the fresh copy replaces them
         keep = ~reread
-        # Every ready shape is either held or re-read, so a count short of that means some shape stopped being
-        # ready (deleted, or re-described by another process): only then read all the ready ids (100k rows).
+        # Every ready shape is either held or re-read, so a count that differs means some shape stopped being
+        # ready (deleted, or re-described by another process) or was missed: only then read all the searchable
+        # ids (100k rows).
         if int(keep.sum()) + new_ids.size != count:
-            live = connection.execute(select(Shape.id).where(self._ready())).scalars()
-            keep &= np.isin(snap.ids, np.fromiter(live, dtype=np.int64))
-            if int(keep.sum()) + new_ids.size < count and not reload:
-                # ready shapes neither held nor re-read: their updated_at is older than the watermark (a writer
-                # whose clock is more than the 1 s overlap behind ours). Read everything once.
+            live = np.fromiter(connection.execute(self._searchable(Shape.id)).scalars(), dtype=np.int64)
+            keep &= np.isin(snap.ids, live)
+            if not reload and not np.isin(live, np.concatenate([snap.ids[keep], new_ids])).all():
+                # searchable shapes neither held nor re-read: their updated_at is older than the watermark (a
+                # writer whose clock is more than the 1 s overlap behind ours). Read everything once.
                 self._snapshot, self._watermark, self._count = empty_snapshot(), None, -1
                 self._refresh_locked(session, reload=True)
                 return

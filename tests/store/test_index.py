@@ -3,11 +3,11 @@
 from datetime import timedelta
 
 import numpy as np
-from sqlalchemy import update
+from sqlalchemy import delete, update
 
 from app.store.db import make_engine, session_factory, transaction
 from app.store.index import ShapeIndex, top_k
-from app.store.models import Shape, utcnow
+from app.store.models import Dictionary, Shape, utcnow
 from app.store.repositories import ShapeRepository
 
 
@@ -125,4 +125,22 @@ def test_a_shape_ready_with_an_old_timestamp_is_found(settings):
         session.execute(update(Shape).where(Shape.id == b).values(updated_at=utcnow() - timedelta(minutes=5)))
     assert index.refresh().ids.tolist() == [a, b]
     assert index.refresh().ids.tolist() == [a, b]  # and the next poll is a quiet one again
+    engine.dispose()
+
+
+def test_a_ready_shape_without_its_dictionary_neither_shows_nor_reloads(settings, monkeypatch):
+    engine = make_engine(settings)
+    writer = session_factory(engine, write=True)
+    index = ShapeIndex(engine, "v1", min_interval_s=0.0)
+    with transaction(writer) as session:
+        a = _ready_shape(session, 1, "cat")
+        broken = _ready_shape(session, 2, "cat")
+        session.execute(delete(Dictionary).where(Dictionary.shape_id == broken))
+    reloads = []
+    refresh_locked = index._refresh_locked
+    monkeypatch.setattr(index, "_refresh_locked", lambda s, reload=False: (reloads.append(reload),
+                                                                         refresh_locked(s, reload))[1])
+    assert index.refresh().ids.tolist() == [a]
+    assert index.refresh().ids.tolist() == [a]
+    assert reloads == [False, False]  # no full reload for the row a load cannot read
     engine.dispose()
