@@ -3,6 +3,7 @@
 from datetime import timedelta
 
 import numpy as np
+import pytest
 from sqlalchemy import delete, update
 
 from app.store.db import make_engine, session_factory, transaction
@@ -17,6 +18,14 @@ def test_top_k_orders_by_distance_then_id():
     assert ids[top_k(distances, ids, 2)].tolist() == [30, 40]
     assert ids[top_k(distances, ids, 10)].tolist() == [30, 40, 50, 20, 10]
     assert top_k(np.zeros(0), np.zeros(0, dtype=np.int64), 3).size == 0
+
+
+@pytest.fixture
+def store(settings):
+    """(a write-session factory, a ShapeIndex of params version "v1" polling without rate limit)."""
+    engine = make_engine(settings)
+    yield session_factory(engine, write=True), ShapeIndex(engine, "v1", min_interval_s=0.0)
+    engine.dispose()
 
 
 def _ready_shape(session, i, label, version="v1"):
@@ -39,10 +48,8 @@ def _ready_shape(session, i, label, version="v1"):
     return shape.id
 
 
-def test_refresh_is_incremental_and_removal_immediate(settings):
-    engine = make_engine(settings)
-    writer = session_factory(engine, write=True)
-    index = ShapeIndex(engine, "v1", min_interval_s=0.0)
+def test_refresh_is_incremental_and_removal_immediate(store):
+    writer, index = store
     assert index.refresh().size == 0
     with transaction(writer) as session:
         a = _ready_shape(session, 1, "cat")
@@ -66,13 +73,10 @@ def test_refresh_is_incremental_and_removal_immediate(settings):
         ShapeRepository(session).delete(session.get(Shape, a))  # deleted by someone else: found by the poll
     assert index.refresh().ids.tolist() == [c]
     np.testing.assert_array_equal(index.snapshot().dictionaries[0], np.full((10, 12), 4, dtype=np.float32))
-    engine.dispose()
 
 
-def test_refresh_replaces_redescribed_shapes_and_keeps_ids_sorted(settings):
-    engine = make_engine(settings)
-    writer = session_factory(engine, write=True)
-    index = ShapeIndex(engine, "v1", min_interval_s=0.0)
+def test_refresh_replaces_redescribed_shapes_and_keeps_ids_sorted(store):
+    writer, index = store
     with transaction(writer) as session:
         a = _ready_shape(session, 1, "cat")
         b = _ready_shape(session, 2, "dog")
@@ -109,14 +113,11 @@ def test_refresh_replaces_redescribed_shapes_and_keeps_ids_sorted(settings):
     assert snap.dictionaries.flags.c_contiguous and snap.labels.tolist() == [
         {b: "dog", c: "cat", late: "cat"}[i] for i in snap.ids.tolist()
     ]
-    engine.dispose()
 
 
-def test_a_shape_ready_with_an_old_timestamp_is_found(settings):
+def test_a_shape_ready_with_an_old_timestamp_is_found(store):
     """A writer whose clock is behind: its row's updated_at is older than the index's watermark."""
-    engine = make_engine(settings)
-    writer = session_factory(engine, write=True)
-    index = ShapeIndex(engine, "v1", min_interval_s=0.0)
+    writer, index = store
     with transaction(writer) as session:
         a = _ready_shape(session, 1, "cat")
     assert index.refresh().ids.tolist() == [a]
@@ -125,13 +126,10 @@ def test_a_shape_ready_with_an_old_timestamp_is_found(settings):
         session.execute(update(Shape).where(Shape.id == b).values(updated_at=utcnow() - timedelta(minutes=5)))
     assert index.refresh().ids.tolist() == [a, b]
     assert index.refresh().ids.tolist() == [a, b]  # and the next poll is a quiet one again
-    engine.dispose()
 
 
-def test_a_ready_shape_without_its_dictionary_neither_shows_nor_reloads(settings, monkeypatch):
-    engine = make_engine(settings)
-    writer = session_factory(engine, write=True)
-    index = ShapeIndex(engine, "v1", min_interval_s=0.0)
+def test_a_ready_shape_without_its_dictionary_neither_shows_nor_reloads(store, monkeypatch):
+    writer, index = store
     with transaction(writer) as session:
         a = _ready_shape(session, 1, "cat")
         broken = _ready_shape(session, 2, "cat")
@@ -143,4 +141,3 @@ def test_a_ready_shape_without_its_dictionary_neither_shows_nor_reloads(settings
     assert index.refresh().ids.tolist() == [a]
     assert index.refresh().ids.tolist() == [a]
     assert reloads == [False, False]  # no full reload for the row a load cannot read
-    engine.dispose()
