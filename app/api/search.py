@@ -110,7 +110,9 @@ def similar(
         raise Conflict(f"shape {shape_id} is {shape.status}, not ready")
     descriptors = services.blobs.get_arrays(shape.descriptors_key)["descriptors"]
     session.close()
-    candidates = services.index.refresh().select(label=label or None, exclude_id=shape_id)
+    # scored against the shape itself too, then left out of the ranking: excluding it first would copy the
+    # whole index (46 MB at 100k shapes) for one row
+    candidates = services.index.refresh().select(label=label or None)
     distances, score_s = services.scorer.score(candidates.dictionaries, descriptors, services.params.sparsity)
     query = {
         "shape_id": shape.id,
@@ -121,7 +123,7 @@ def similar(
         "components_removed": shape.components_removed,
         "area": shape.area,
     }
-    return _respond(services, candidates, distances, 0.0, score_s, k, query, started)
+    return _respond(services, candidates, distances, 0.0, score_s, k, query, started, exclude_id=shape_id)
 
 
 def _respond(
@@ -133,12 +135,15 @@ def _respond(
     k: int,
     query: dict[str, Any],
     started: float,
+    exclude_id: int | None = None,
 ) -> SearchResponse:
-    # a shape deleted while the query was computed must not come back
-    alive = np.isin(candidates.ids, services.index.snapshot().ids)
-    if not alive.all():
-        candidates, distances = candidates.take(alive), distances[alive]
-    order = top_k(distances, candidates.ids, k)
+    # a shape deleted while the query was computed must not come back (positions only: no copy of the index)
+    eligible = np.isin(candidates.ids, services.index.snapshot().ids)
+    if exclude_id is not None:
+        eligible &= candidates.ids != exclude_id
+    positions = np.flatnonzero(eligible)
+    order = positions[top_k(distances[positions], candidates.ids[positions], k)]
+    excluded = exclude_id is not None and candidates.position(exclude_id) is not None
     matches = [
         Match(
             rank=rank,
@@ -155,7 +160,7 @@ def _respond(
     return SearchResponse(
         matches=matches,
         query=query,
-        database_size=candidates.size,
+        database_size=candidates.size - int(excluded),
         params_version=services.params.version,
         timing_ms={
             "describe": round(describe_s * 1000, 2),

@@ -33,20 +33,17 @@ class IndexSnapshot:
     def size(self) -> int:
         return int(self.ids.shape[0])
 
-    def select(self, label: str | None = None, exclude_id: int | None = None) -> IndexSnapshot:
-        """The entries matching ``label`` (all when None), without ``exclude_id``.
+    def select(self, label: str | None = None) -> IndexSnapshot:
+        """The entries with ``label`` (all when None).
 
         The whole snapshot itself when nothing is filtered out; otherwise one copy of the matching rows only
-        (480 bytes per shape with d = 10, K = 12), which is what the scoring kernel needs contiguously.
+        (480 bytes per shape with d = 10, K = 12), which is what the scoring kernel needs contiguously. (A single
+        shape to leave out, as for /similar, is better scored and then dropped from the ranking: no copy.)
         """
-        mask = np.ones(self.size, dtype=bool)
-        if label is not None:
-            mask &= self.labels == label
-        if exclude_id is not None:
-            mask &= self.ids != exclude_id
-        if mask.all():
+        if label is None:
             return self
-        return self.take(mask)
+        mask = self.labels == label
+        return self if mask.all() else self.take(mask)
 
     def take(self, mask: np.ndarray) -> IndexSnapshot:
         return IndexSnapshot(

@@ -73,6 +73,15 @@ def test_search_label_filter_similar_and_explain(service, database):
     similar = service.client.get(f"/v1/shapes/{sphere}/similar", params={"top_k": 3}).json()
     assert sphere not in [m["shape_id"] for m in similar["matches"]]
     assert similar["matches"][0]["label"] == "sphere"
+    library = service.search(mesh_bytes("sphere", 0), top_k=1).json()["database_size"]
+    everything = service.client.get(f"/v1/shapes/{sphere}/similar", params={"top_k": 100}).json()
+    assert everything["database_size"] == len(everything["matches"]) == library - 1  # all but the shape itself
+    assert sphere not in [m["shape_id"] for m in everything["matches"]]
+    spheres = service.client.get(f"/v1/shapes/{sphere}/similar", params={"top_k": 100, "label": "sphere"}).json()
+    assert {m["label"] for m in spheres["matches"]} == {"sphere"} and sphere not in [
+        m["shape_id"] for m in spheres["matches"]
+    ]
+    assert spheres["database_size"] == len(spheres["matches"])
 
     query = mesh_bytes("sphere", 2)
     explained = service.search(query, params={"explain": sphere}, top_k=3).json()

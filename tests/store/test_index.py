@@ -60,7 +60,8 @@ def test_refresh_is_incremental_and_removal_immediate(store):
     assert snap.dictionaries.shape == (2, 10, 12) and snap.dictionaries.dtype == np.float32
     assert snap.dictionaries.flags.c_contiguous
     assert snap.select(label="cat").ids.tolist() == [a]
-    assert snap.select(exclude_id=a).ids.tolist() == [b]
+    assert snap.select(label="dog").ids.tolist() == [b]
+    assert snap.select() is snap  # no filter, no copy
 
     with transaction(writer) as session:
         c = _ready_shape(session, 4, "cat")
