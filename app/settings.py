@@ -95,6 +95,15 @@ class Settings(BaseSettings):
     def is_sqlite(self) -> bool:
         return self.resolved_database_url.startswith("sqlite")
 
+    def environment(self) -> dict[str, str]:
+        """The ``SPARSESHAPE_*`` variables that make another process read exactly these settings."""
+        env = {}
+        for name, value in self.model_dump().items():
+            if value is None:
+                continue
+            env[f"SPARSESHAPE_{name.upper()}"] = ",".join(value) if isinstance(value, list) else str(value)
+        return env
+
     def params(self) -> Params:
         """The numeric-core parameters: the preset, with the configured overrides."""
         return _params(self.preset, self.ksvd_max_iter)

@@ -25,15 +25,9 @@ import tempfile
 import time
 from pathlib import Path
 
+from workers.threads import THREAD_VARIABLES  # only os: safe before numpy in the children
+
 ROOT = Path(__file__).resolve().parents[1]
-THREAD_VARIABLES = (
-    "OMP_NUM_THREADS",
-    "OPENBLAS_NUM_THREADS",
-    "MKL_NUM_THREADS",
-    "NUMBA_NUM_THREADS",
-    "VECLIB_MAXIMUM_THREADS",
-    "NUMEXPR_NUM_THREADS",
-)
 
 
 # ---- 1. stages -------------------------------------------------------------------------------------------
@@ -122,14 +116,8 @@ def scaling_rows(batch: int, size: int) -> list[dict]:
 # ---- 3. search over HTTP ---------------------------------------------------------------------------------
 
 
-def _settings_env(settings) -> dict[str, str]:  # the same mapping as tests/conftest.py settings_env
-    env = {k: v for k, v in os.environ.items() if not k.startswith("SPARSESHAPE_")}
-    for name, value in settings.model_dump().items():
-        if value is None:
-            continue
-        if isinstance(value, list):
-            value = ",".join(value)
-        env[f"SPARSESHAPE_{name.upper()}"] = str(value)
+def _settings_env(settings) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SPARSESHAPE_")} | settings.environment()
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     return env
 

@@ -178,13 +178,7 @@ def settings(backend: str, make_settings: Callable[..., Settings]) -> Settings:
 
 def settings_env(settings: Settings) -> dict[str, str]:
     """The environment that makes a subprocess read exactly ``settings`` (plus one BLAS thread)."""
-    env = {k: v for k, v in os.environ.items() if not k.startswith("SPARSESHAPE_")}
-    for name, value in settings.model_dump().items():
-        if value is None:
-            continue
-        if isinstance(value, list):
-            value = ",".join(value)
-        env[f"SPARSESHAPE_{name.upper()}"] = str(value)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SPARSESHAPE_")} | settings.environment()
     for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
         env[name] = "1"
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)

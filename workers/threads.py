@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 
-_VARIABLES = (
+THREAD_VARIABLES = (
     "OMP_NUM_THREADS",
     "OPENBLAS_NUM_THREADS",
     "MKL_NUM_THREADS",
@@ -17,7 +17,7 @@ _VARIABLES = (
 def pin_environment(env: dict[str, str] | None = None) -> dict[str, str]:
     """Set the thread-count variables (before numpy/numba are imported); returns the mapping it changed."""
     target = os.environ if env is None else env
-    for name in _VARIABLES:
+    for name in THREAD_VARIABLES:
         target.setdefault(name, "1")
     return target  # type: ignore[return-value]
 

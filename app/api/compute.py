@@ -202,10 +202,9 @@ def validate_mesh(data: bytes, fmt: str, limits: Any = None) -> dict[str, int]:
     from sparseshape import InvalidMeshError, pipeline
 
     mesh = _load_checked(data, fmt, limits)
-    minimum = getattr(pipeline, "MIN_VERTICES", 20)
-    if mesh.n_vertices < minimum:  # describe would refuse it; say so now rather than from a worker
+    if mesh.n_vertices < pipeline.MIN_VERTICES:  # describe would refuse it; say so now rather than from a worker
         raise InvalidMeshError(
-            f"the mesh has {mesh.n_vertices} vertices after cleaning; at least {minimum} are needed"
+            f"the mesh has {mesh.n_vertices} vertices after cleaning; at least {pipeline.MIN_VERTICES} are needed"
         )
     return {"n_vertices": int(mesh.n_vertices), "n_faces": int(mesh.n_faces)}
 

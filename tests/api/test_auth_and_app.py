@@ -70,3 +70,12 @@ def test_metrics_report_latency_queue_and_index(make_settings, backend):
     assert 'route="/v1/shapes/{shape_id}",status="404"' in text
     assert 'sparseshape_jobs{status="queued"} 1.0' in text
     assert "sparseshape_index_size 0.0" in text
+
+
+def test_settings_environment_round_trips(tmp_path, monkeypatch):
+    from app.settings import Settings
+
+    settings = Settings(data_dir=tmp_path, api_keys=["k1", "k2"], preset="paper", ksvd_max_iter=7, top_k_max=5)
+    for name, value in settings.environment().items():
+        monkeypatch.setenv(name, value)
+    assert Settings() == settings
