@@ -1,13 +1,6 @@
 # One image for the api, worker and migrate services (see docker-compose.yml).
 # The benchmark meshes under ../shared/data are research-only: they are never copied into this image.
-
-FROM node:20-slim AS web
-WORKDIR /src/app/web
-COPY app/web/package.json app/web/package-lock.json ./
-RUN npm ci --no-audit --no-fund --silent \
- && mkdir -p /vendor \
- && cp node_modules/three/build/three.module.js node_modules/three/build/three.core.js \
-       node_modules/three/examples/jsm/controls/OrbitControls.js /vendor/
+# The page's three.js is committed under app/web/static/vendor/, so the image needs no Node.js stage.
 
 FROM python:3.11-slim
 # No image-wide thread pins: workers and the API's query children pin their own pools to one thread
@@ -19,14 +12,13 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     SPARSESHAPE_DATA_DIR=/data \
     NUMBA_CACHE_DIR=/tmp/numba
 WORKDIR /app
-COPY pyproject.toml README.md* ./
+COPY pyproject.toml setup.cfg README.md* ./
 COPY sparseshape ./sparseshape
 COPY sparseshape_client ./sparseshape_client
 COPY app ./app
 COPY workers ./workers
 COPY migrations ./migrations
 COPY bench ./bench
-COPY --from=web /vendor ./app/web/static/vendor
 RUN rm -rf app/web/node_modules \
  && pip install . \
  && useradd --create-home --uid 10001 sparseshape \

@@ -1,51 +1,59 @@
 # Two commands for a newcomer: `make run` and `make test`. Everything else is a helper of those.
 PYTHON ?= python3
 VENV ?= .venv
+HOST ?= 127.0.0.1
+PORT ?= 8000
 PY := $(VENV)/bin/python
-STAMP := $(VENV)/.installed
-VENDOR := app/web/static/vendor/three.module.js
+# `make run` installs what the service needs; `make test` adds the test and benchmark extras (most of the size).
+RUNTIME := $(VENV)/.installed-runtime
+DEV := $(VENV)/.installed-dev
 
 .PHONY: run test venv web lint typecheck pytest browser bench clean
 
-venv: $(STAMP)
+venv: $(DEV)
 
-$(STAMP): pyproject.toml
-	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+$(PY):
+	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
+
+# Editable installs put the checkout on sys.path (setup.cfg: editable_wheel mode = compat).
+$(RUNTIME): pyproject.toml setup.cfg | $(PY)
+	$(PY) -m pip install -q -e .
+	touch $@
+
+$(DEV): pyproject.toml setup.cfg | $(PY)
 	$(PY) -m pip install -q -e '.[test,bench]'
-	touch $(STAMP)
+	touch $@ $(RUNTIME)
 
-# three.js comes from the npm registry and is copied next to the page, so the page works offline.
-web: $(VENDOR)
-
-$(VENDOR): app/web/package.json app/web/package-lock.json
+# three.js is committed under app/web/static/vendor/ (with its licence), so neither `make run` nor a wheel needs
+# npm. This refreshes it from the npm registry after a version change in app/web/package.json.
+web:
 	cd app/web && npm ci --no-audit --no-fund --silent
-	mkdir -p app/web/static/vendor
 	cp app/web/node_modules/three/build/three.module.js app/web/node_modules/three/build/three.core.js \
-	   app/web/node_modules/three/examples/jsm/controls/OrbitControls.js app/web/static/vendor/
-	touch $(VENDOR)
+	   app/web/node_modules/three/examples/jsm/controls/OrbitControls.js app/web/node_modules/three/LICENSE \
+	   app/web/static/vendor/
 
-run: venv web
-	$(VENV)/bin/sparseshape serve --host 127.0.0.1 --port 8000
+run: $(RUNTIME)
+	$(VENV)/bin/sparseshape serve --host $(HOST) --port $(PORT)
 
 # Debian's Chromium for the browser test (root on CI machines; skipped quietly where it is already there).
 browser:
 	@command -v chromium >/dev/null 2>&1 || (apt-get update -qq && apt-get install -y -qq chromium chromium-driver >/dev/null)
 
-lint: venv
+lint: $(DEV)
 	$(VENV)/bin/ruff check sparseshape sparseshape_client app workers bench tests migrations
 	$(VENV)/bin/lint-imports --no-cache --no-logo
 
-typecheck: venv
+typecheck: $(DEV)
 	$(VENV)/bin/mypy sparseshape sparseshape_client app workers
 
-pytest: venv web browser
+pytest: $(DEV) browser
 	$(PY) -m pytest $(PYTEST_ARGS)
 
 test: lint typecheck pytest
 
-bench: venv
+bench: $(DEV)
 	$(PY) -m bench.core
 
 clean:
-	rm -rf $(VENV) app/web/node_modules app/web/static/vendor
+	rm -rf $(VENV) app/web/node_modules

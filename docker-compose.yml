@@ -1,12 +1,13 @@
 # docker compose up: PostgreSQL, then migrations, then the API and the workers (one image).
-# Writes need `Authorization: Bearer $SPARSESHAPE_API_KEYS` here (set your own key in the environment or .env).
+# Writes need `Authorization: Bearer $SPARSESHAPE_API_KEYS`. There is no default key: without one in the
+# environment or in .env next to this file, compose refuses to start (a well-known default would let anyone write).
 x-service: &service
   build: .
   image: sparseshape:latest
   environment:
     SPARSESHAPE_DATABASE_URL: postgresql+psycopg://sparseshape:sparseshape@postgres:5432/sparseshape
     SPARSESHAPE_DATA_DIR: /data
-    SPARSESHAPE_API_KEYS: ${SPARSESHAPE_API_KEYS:-change-me}
+    SPARSESHAPE_API_KEYS: "${SPARSESHAPE_API_KEYS:?set SPARSESHAPE_API_KEYS to your write key, in the environment or in .env}"
   volumes:
     - blobs:/data
   restart: unless-stopped

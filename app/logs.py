@@ -70,10 +70,19 @@ def _record_with_context(*args: Any, **kwargs: Any) -> logging.LogRecord:
     return record
 
 
+class _DropAll(logging.Filter):
+    """On ``uvicorn.access``: the service writes its own access line (``sparseshape.access``: request id, status,
+    duration) for every request, and uvicorn's would say the same again."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return False
+
+
 def configure_logging(level: str = "INFO", fmt: str = "json") -> None:
     """Install one stderr handler on the root logger (idempotent; replaces only a handler of ours).
 
-    uvicorn's own loggers propagate to it, so their lines are JSON too.
+    uvicorn's own loggers propagate to it, so their lines are JSON too; its access log is silenced (a filter,
+    which uvicorn's own logging setup, before or after this, leaves in place), so each request is logged once.
     """
     logging.setLogRecordFactory(_record_with_context)
     root = logging.getLogger()
@@ -92,3 +101,6 @@ def configure_logging(level: str = "INFO", fmt: str = "json") -> None:
         logger = logging.getLogger(name)
         logger.handlers = []
         logger.propagate = True
+    access = logging.getLogger("uvicorn.access")
+    if not any(isinstance(f, _DropAll) for f in access.filters):
+        access.addFilter(_DropAll())

@@ -21,7 +21,7 @@ from starlette.datastructures import MutableHeaders
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from app.api import health, jobs, labels, metrics, search, shapes
+from app.api import docs, health, jobs, labels, metrics, search, shapes
 from app.api.asgi import StatusRecorder
 from app.errors import AppError, error_body
 from app.logs import configure_logging, request_id
@@ -63,6 +63,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         version="0.1.0",
         description="Full and partial 3D shape retrieval by sparse reconstruction of I-HKS descriptors.",
         lifespan=lifespan,
+        docs_url=None,  # app.api.docs serves /docs from the package's assets
+        redoc_url=None,
         # enforced while the body streams in (chunked uploads included), before multipart parsing spools it
         max_body_size=settings.max_upload_bytes + _MULTIPART_SLACK,
     )
@@ -70,7 +72,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.metrics = metrics.Metrics(lambda: getattr(app.state, "services", None))
     _install_error_handlers(app)
     app.add_middleware(metrics.LatencyMiddleware, metrics=app.state.metrics)
-    for module in (shapes, search, jobs, labels, health, metrics):
+    for module in (shapes, search, jobs, labels, health, metrics, docs):
         app.include_router(module.router)
     _mount_web(app)
     _document_errors(app)

@@ -90,6 +90,7 @@ class Shape:
     updated_at: str | None = None
     thumbnail_url: str | None = None
     duplicate: bool = False
+    note: str | None = None  # e.g. a duplicate upload whose label differs from the stored one (which is kept)
     raw: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
 
     @classmethod
@@ -201,6 +202,17 @@ def mesh_to_ply(vertices: np.ndarray, faces: np.ndarray) -> bytes:
 
 
 QueryInput = str | Path | bytes | tuple[np.ndarray, np.ndarray] | Any
+# Raw bytes go up under a name without an extension: the API then tells the format from the content, as it does
+# for any upload whose name says nothing (OFF, PLY, GLB, glTF and STL by their headers; OBJ by its first lines).
+UNNAMED_QUERY = "query"
+
+
+class _Unset:
+    def __repr__(self) -> str:
+        return "UNSET"
+
+
+UNSET: Any = _Unset()  # `update_shape`: a field not given is left as it is (None clears a label)
 
 
 def _query_file(query: QueryInput, filename: str | None) -> tuple[str, bytes]:
@@ -209,9 +221,7 @@ def _query_file(query: QueryInput, filename: str | None) -> tuple[str, bytes]:
         path = Path(query)
         return filename or path.name, path.read_bytes()
     if isinstance(query, bytes | bytearray | memoryview):
-        if filename is None:
-            raise ValueError("pass `filename` (e.g. 'query.off') with raw bytes so the API knows the format")
-        return filename, bytes(query)
+        return filename or UNNAMED_QUERY, bytes(query)
     if isinstance(query, tuple) and len(query) == 2:
         vertices, faces = query
     elif hasattr(query, "vertices") and hasattr(query, "faces"):
@@ -337,6 +347,27 @@ class Client:
     def delete(self, shape_id: int) -> None:
         self._request("DELETE", f"/v1/shapes/{shape_id}")
 
+    def update_shape(
+        self,
+        shape_id: int,
+        *,
+        label: str | None = UNSET,
+        name: str = UNSET,
+        metadata: Mapping[str, Any] | None = UNSET,
+    ) -> Shape:
+        """Change a stored shape's ``label``, ``name`` and/or ``metadata`` (``PATCH /v1/shapes/{id}``).
+
+        Arguments left out are kept; ``label=None`` removes the label, ``metadata`` replaces the stored object
+        (``None`` or ``{}``: none). Searches with ``label=`` see the change at once. Returns the updated record.
+        """
+        changes: dict[str, Any] = {}
+        for key, value in (("label", label), ("name", name), ("metadata", metadata)):
+            if value is not UNSET:
+                changes[key] = dict(value) if isinstance(value, Mapping) else value
+        if not changes:
+            raise ValueError("give at least one of `label`, `name`, `metadata` to change")
+        return Shape.from_json(self._request("PATCH", f"/v1/shapes/{shape_id}", json=changes).json())
+
     def wait(self, shape_id: int, timeout: float = 300.0, poll_interval: float = 0.25) -> Shape:
         """Poll a shape until it is ``ready`` or ``failed``; :class:`WaitTimeout` after ``timeout`` s."""
         deadline = time.monotonic() + timeout
@@ -379,28 +410,35 @@ class Client:
         path_or_mesh: QueryInput,
         top_k: int = 10,
         label: str | None = None,
-        explain: int | None = None,
+        explain: int | str | None = None,
         filename: str | None = None,
     ) -> SearchResult:
         """Rank stored shapes by how well their dictionaries reconstruct the query's descriptors.
 
-        ``path_or_mesh`` is a file path, raw bytes (give ``filename`` so the format is known), a
-        ``sparseshape.Mesh`` or a ``(vertices, faces)`` pair (sent as binary PLY). ``explain=<shape_id>``
-        adds the per-vertex reconstruction error of the query under that shape in ``SearchResult.explain``.
+        ``path_or_mesh`` is a file path, raw bytes (the API tells the format from the content; ``filename``,
+        e.g. ``"query.obj"``, names it instead), a ``sparseshape.Mesh`` or a ``(vertices, faces)`` pair (sent as
+        binary PLY). ``explain="top"`` adds the per-vertex reconstruction error of the query under the best
+        match in ``SearchResult.explain``; ``explain=<shape id>`` under that shape.
         """
         upload_name, content = _query_file(path_or_mesh, filename)
         data: dict[str, str] = {"top_k": str(top_k)}
         if label is not None:
             data["label"] = label
-        params = {"explain": explain} if explain else None
-        response = self._request(
-            "POST", "/v1/search", params=params, data=data, files={"file": (upload_name, content)}
-        )
+        if isinstance(explain, bool) or (isinstance(explain, str) and explain != "top"):
+            raise ValueError(f"`explain` takes 'top' or a shape id, got {explain!r}")
+        if explain == "top":
+            data["explain"] = "top"
+        elif explain is not None:
+            data["explain_shape_id"] = str(int(explain))
+        response = self._request("POST", "/v1/search", data=data, files={"file": (upload_name, content)})
         return SearchResult.from_json(response.json())
 
-    def similar(self, shape_id: int, top_k: int = 10) -> SearchResult:
+    def similar(self, shape_id: int, top_k: int = 10, label: str | None = None) -> SearchResult:
         """Search with a stored shape's own descriptors as the query (the shape itself excluded)."""
-        body = self._request("GET", f"/v1/shapes/{shape_id}/similar", params={"top_k": top_k}).json()
+        params: dict[str, Any] = {"top_k": top_k}
+        if label is not None:
+            params["label"] = label
+        body = self._request("GET", f"/v1/shapes/{shape_id}/similar", params=params).json()
         return SearchResult.from_json(body)
 
     # -- service -----------------------------------------------------------------------------------------

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import time
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -15,7 +16,7 @@ from app.store.shapes import ShapeResults, mark_ready
 from workers.context import JobContext, LeaseLost
 
 if TYPE_CHECKING:
-    from sparseshape import ShapeDescription
+    from sparseshape import Params, ShapeDescription
 
 log = logging.getLogger("sparseshape.worker")
 
@@ -58,6 +59,31 @@ def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
     except LeaseLost:
         _discard_if_deleted(ctx, job, [descriptors_key, mesh_key, thumbnail_key])
         raise
+
+
+def warm_up(params: Params) -> float | None:
+    """Describe a small built-in mesh under ``params`` once, at worker start; returns the seconds it took, or None
+    when it failed (the first job then pays for it, nothing else changes).
+
+    The K-SVD kernels are numba functions, compiled on their first call (about 13 s measured on a 2-core machine
+    with an empty numba cache; loading them from the cache takes a fraction of a second) -- without this, inside
+    the first job, whose stored ``timings.ksvd`` then holds the compilation. Describing a real mesh under the
+    worker's own parameters takes every code path and argument type a job takes; the lazy imports of the spectrum
+    and the mesh code are paid here too.
+    """
+    import trimesh
+
+    from sparseshape import describe
+    from sparseshape.mesh import clean_mesh
+
+    started = time.perf_counter()
+    try:
+        sphere = trimesh.creation.icosphere(subdivisions=3)  # 642 vertices: above any usual n_eigenpairs
+        describe(clean_mesh(np.asarray(sphere.vertices), np.asarray(sphere.faces)), params)
+    except Exception:
+        log.warning("kernel warm-up failed; the first job compiles them", exc_info=True)
+        return None
+    return time.perf_counter() - started
 
 
 def _results(

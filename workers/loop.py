@@ -25,6 +25,7 @@ from app.store.db import make_engine, session_factory, transaction
 from app.store.jobs import ClaimedJob, claim_job, fail_exhausted, fail_job, renew_lease, retry_job
 from sparseshape.errors import ShapeError
 from workers.context import JobContext, JobRunner, LeaseLost
+from workers.describe import warm_up
 from workers.runners import RUNNERS
 
 log = logging.getLogger("sparseshape.worker")
@@ -214,13 +215,21 @@ def _configure_logging(settings: Settings) -> None:
 
 
 def worker_process(runners: Mapping[str, JobRunner] | None = None) -> None:
-    """Entry point of one worker process (settings from the environment; ``runners`` as for ``Worker``)."""
+    """Entry point of one worker process (settings from the environment; ``runners`` as for ``Worker``).
+
+    With the default runners it describes a small mesh first (`workers.describe.warm_up`), before claiming a job,
+    so that no job's stored timings include the kernels' compilation.
+    """
     from app.runtime import prepare_compute_process
 
     prepare_compute_process(preload=("trimesh",))  # trimesh loaded once at start, not inside the first job
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1 <pid>`: dump every thread's stack
     settings = get_settings()
     _configure_logging(settings)
+    if runners is None:  # the real describe job (tests' stub runners compute nothing)
+        seconds = warm_up(settings.params())
+        if seconds is not None:
+            log.info("kernels ready", extra={"warm_up_s": round(seconds, 3)})
     worker = Worker(settings, runners)
     worker.install_signal_handlers()
     try:

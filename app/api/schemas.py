@@ -6,7 +6,7 @@ from datetime import datetime
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from app.services.queries import QueryInfo  # the query of a search response, built with its description
 from app.store.models import Job, Shape
@@ -51,9 +51,16 @@ class ShapeRecord(BaseModel):
     created_at: str
     updated_at: str
     duplicate: bool = False
+    note: str | None = Field(
+        default=None,
+        description="what the request asked for and did not get: a duplicate upload keeps the stored shape's "
+        "label, name and metadata (change them with PATCH /v1/shapes/{id})",
+    )
 
     @classmethod
-    def of(cls, shape: Shape, *, job_id: int | None = None, duplicate: bool = False) -> ShapeRecord:
+    def of(
+        cls, shape: Shape, *, job_id: int | None = None, duplicate: bool = False, note: str | None = None
+    ) -> ShapeRecord:
         base = f"/v1/shapes/{shape.id}"
         return cls(
             id=shape.id,
@@ -82,7 +89,20 @@ class ShapeRecord(BaseModel):
             created_at=_iso(shape.created_at) or "",
             updated_at=_iso(shape.updated_at) or "",
             duplicate=duplicate,
+            note=note,
         )
+
+
+class ShapeUpdate(BaseModel):
+    """``PATCH /v1/shapes/{id}``: the fields to change, each optional; a field left out is kept."""
+
+    model_config = ConfigDict(extra="forbid")  # a misspelt field is a 422, not a silent no-op
+
+    name: str | None = Field(default=None, max_length=255, description="a non-empty name")
+    label: str | None = Field(default=None, max_length=255, description="the new label; null or \"\": none")
+    metadata: dict[str, Any] | None = Field(
+        default=None, description="a JSON object that replaces the stored one (not merged); null or {}: none"
+    )
 
 
 class ShapePage(BaseModel):

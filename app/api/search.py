@@ -6,11 +6,12 @@ from __future__ import annotations
 import time
 from typing import Annotated, Any
 
-from fastapi import APIRouter, File, Form, Path, Query, UploadFile
+from fastapi import APIRouter, Depends, File, Path, Query, UploadFile
 
-from app.api.deps import AUTH_ERRORS, MAX_ID, SearchAccess, ServicesDep, SessionDep, ShapeId
+from app.api.deps import AUTH_ERRORS, SearchAccess, ServicesDep, SessionDep, ShapeId
+from app.api.params import LABEL_HELP, TOP_K_HELP, UploadSearchParams, search_params
 from app.api.schemas import ErrorBody, Explain, SearchResponse
-from app.api.uploads import check_top_k, clean_text, read_mesh_upload
+from app.api.uploads import read_mesh_upload
 from app.services import search as service
 
 router = APIRouter(tags=["search"])
@@ -34,20 +35,23 @@ QueryHandle = Annotated[
 def search(
     services: ServicesDep,
     file: Annotated[UploadFile, File(description="the query mesh (full or partial)")],
-    top_k: Annotated[int, Form(ge=1, description="at most SPARSESHAPE_TOP_K_MAX (default 100)")] = 10,
-    label: Annotated[str | None, Form(max_length=255)] = None,
-    explain: Annotated[
-        int | None,
-        Query(ge=1, le=MAX_ID, description="a shape id: add per-vertex errors under its dictionary"),
-    ] = None,
+    given: Annotated[UploadSearchParams, Depends()],
 ) -> SearchResponse:
-    """Database shapes ranked by the mean sparse reconstruction error of the query's descriptors (eq. 9)."""
+    """Database shapes ranked by the mean sparse reconstruction error of the query's descriptors (eq. 9).
+
+    ``top_k``, ``label``, ``explain`` and ``explain_shape_id`` may each be a form field or in the query string.
+    """
     started = time.perf_counter()
-    k = check_top_k(top_k, services.settings.top_k_max)
-    label = clean_text(label, "label")
+    params = given.validated(services.settings.top_k_max)
     data, filename = read_mesh_upload(file, services.settings.max_upload_bytes)
     result = service.search_upload(
-        services, data=data, filename=filename, top_k=k, label=label, explain=explain, started=started
+        services,
+        data=data,
+        filename=filename,
+        top_k=params.top_k,
+        label=params.label,
+        explain=params.explain,
+        started=started,
     )
     return SearchResponse.of(result)
 
@@ -58,7 +62,7 @@ def search(
     responses={
         404: {
             "model": ErrorBody,
-            "description": "the query expired (search again, with ?explain=), or the shape is not searchable",
+            "description": "the query expired (search again, with explain_shape_id), or the shape is not searchable",
         },
         422: {"model": ErrorBody},
         503: {"model": ErrorBody, "description": "the scorer is saturated"},
@@ -67,7 +71,8 @@ def search(
     dependencies=[SearchAccess],
 )
 def explain_match(services: ServicesDep, handle: QueryHandle, shape_id: ShapeId) -> Explain:
-    """The same body as ``POST /v1/search?explain=<shape_id>``'s ``explain``, for a query searched moments ago.
+    """The same body as ``POST /v1/search?explain_shape_id=<shape_id>``'s ``explain``, for a query searched
+    moments ago.
 
     No upload and no describe: the query's description is kept, by handle, in the memory of the API process
     that searched it (a few dozen, for minutes). Another process, or an expired handle, answers 404.
@@ -85,12 +90,16 @@ def similar(
     services: ServicesDep,
     session: SessionDep,
     shape_id: ShapeId,
-    top_k: Annotated[int, Query(ge=1, description="at most SPARSESHAPE_TOP_K_MAX (default 100)")] = 10,
-    label: Annotated[str | None, Query(max_length=255)] = None,
+    top_k: Annotated[int | None, Query(description=TOP_K_HELP)] = None,
+    label: Annotated[str | None, Query(max_length=255, description=LABEL_HELP)] = None,
 ) -> SearchResponse:
-    """The same ranking, with the stored shape's own descriptors as the query (the shape itself excluded)."""
+    """The same ranking, with the stored shape's own descriptors as the query (the shape itself excluded).
+
+    Parameters in the query string (a GET has no form).
+    """
     started = time.perf_counter()
-    k = check_top_k(top_k, services.settings.top_k_max)
-    label = clean_text(label, "label")
-    result = service.search_similar(services, session, shape_id=shape_id, top_k=k, label=label, started=started)
+    params = search_params(top_k, label, None, None, services.settings.top_k_max)
+    result = service.search_similar(
+        services, session, shape_id=shape_id, top_k=params.top_k, label=params.label, started=started
+    )
     return SearchResponse.of(result)

@@ -10,8 +10,8 @@ from fastapi import APIRouter, File, Form, Query, Response, UploadFile
 from fastapi.responses import JSONResponse
 
 from app.api.deps import AUTH_ERRORS, ServicesDep, SessionDep, ShapeId, WriteAccess
-from app.api.schemas import ErrorBody, MeshBody, ShapePage, ShapeRecord
-from app.api.uploads import clean_text, parse_metadata, read_mesh_upload
+from app.api.schemas import ErrorBody, MeshBody, ShapePage, ShapeRecord, ShapeUpdate
+from app.api.uploads import clean_text, parse_metadata, read_mesh_upload, validated_update
 from app.errors import InvalidInput, NotFound
 from app.services import shapes as service
 from app.store.models import ShapeStatus
@@ -29,7 +29,11 @@ _MEDIA_TYPES = {"glb": "model/gltf-binary", "gltf": "model/gltf+json", "stl": "m
     response_model=ShapeRecord,
     dependencies=[WriteAccess],
     responses={
-        200: {"model": ShapeRecord, "description": "identical content already stored (duplicate: true)"},
+        200: {
+            "model": ShapeRecord,
+            "description": "identical content already stored (duplicate: true); the stored label, name and "
+            "metadata are kept, and `note` says which of this upload's differ",
+        },
         **AUTH_ERRORS,
         413: {"model": ErrorBody, "description": "file, body, vertices or faces over the limit"},
         415: {
@@ -48,7 +52,8 @@ def upload_shape(
     label: Annotated[str | None, Form(max_length=255)] = None,
     metadata: Annotated[str | None, Form(description="a JSON object")] = None,
 ) -> JSONResponse | ShapeRecord:
-    """Store a mesh and queue it for description; ``200`` with ``duplicate: true`` if its content is known."""
+    """Store a mesh and queue it for description; ``200`` with ``duplicate: true`` if its content is known
+    (nothing is changed then: ``note`` names the fields of this upload that were not applied)."""
     settings = services.settings
     name, label = clean_text(name, "name"), clean_text(label, "label")
     meta = parse_metadata(metadata, settings.max_metadata_bytes, settings.max_metadata_depth)
@@ -56,7 +61,7 @@ def upload_shape(
     stored = service.store_upload(
         services, session, data=data, filename=filename, name=name, label=label, metadata=meta
     )
-    record = ShapeRecord.of(stored.shape, job_id=stored.job_id, duplicate=stored.duplicate)
+    record = ShapeRecord.of(stored.shape, job_id=stored.job_id, duplicate=stored.duplicate, note=stored.note)
     if stored.duplicate:
         return JSONResponse(record.model_dump(mode="json"), status_code=200)
     return record
@@ -64,6 +69,7 @@ def upload_shape(
 
 @router.get("", response_model=ShapePage, responses={422: {"model": ErrorBody}})
 def list_shapes(
+    services: ServicesDep,
     session: SessionDep,
     label: Annotated[str | None, Query(max_length=255)] = None,
     status: Annotated[ShapeStatus | None, Query(description="queued | processing | ready | failed")] = None,
@@ -86,14 +92,42 @@ def list_shapes(
     rows = ShapeRepository(session).page(
         label=label, status=status, sha256=sha256, limit=limit + 1, after_id=after_id
     )
+    service.catch_up_index(services, rows[:limit])  # a shape listed as ready is searchable on the next request
     items = [ShapeRecord.of(shape) for shape in rows[:limit]]
     next_cursor = str(rows[limit - 1].id) if len(rows) > limit else None
     return ShapePage(items=items, next_cursor=next_cursor)
 
 
 @router.get("/{shape_id}", response_model=ShapeRecord, responses=_ERRORS)
-def get_shape(session: SessionDep, shape_id: ShapeId) -> ShapeRecord:
+def get_shape(services: ServicesDep, session: SessionDep, shape_id: ShapeId) -> ShapeRecord:
+    """The shape's record; once it says ``ready``, searches (in this API process) find the shape."""
     shape = service.get_shape(session, shape_id)
+    service.catch_up_index(services, [shape])
+    job = ShapeRepository(session).latest_job(shape_id)
+    return ShapeRecord.of(shape, job_id=job.id if job else None)
+
+
+@router.patch(
+    "/{shape_id}",
+    response_model=ShapeRecord,
+    dependencies=[WriteAccess],
+    responses={**_ERRORS, **AUTH_ERRORS},
+)
+def update_shape(
+    services: ServicesDep, session: SessionDep, shape_id: ShapeId, changes: ShapeUpdate
+) -> ShapeRecord:
+    """Change a shape's label, name and/or metadata (a JSON object; validated as for uploads).
+
+    Fields left out are kept; ``label: null`` removes the label, ``metadata`` replaces the stored object.
+    Searches with ``label=`` see the new label at once.
+    """
+    settings = services.settings
+    fields = validated_update(
+        changes.model_dump(include=changes.model_fields_set),
+        settings.max_metadata_bytes,
+        settings.max_metadata_depth,
+    )
+    shape = service.update_shape(services, session, shape_id, fields)
     job = ShapeRepository(session).latest_job(shape_id)
     return ShapeRecord.of(shape, job_id=job.id if job else None)
 

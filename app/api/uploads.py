@@ -1,4 +1,5 @@
-"""Form-field validation at the boundary: the upload's size and file name, metadata, text fields, ``top_k``.
+"""Validation at the boundary: the upload's size and file name, metadata, text fields, ``top_k``, and the fields
+of a shape update (``PATCH /v1/shapes/{id}``), held to the same rules as an upload's.
 
 Every rejection is an ``AppError`` (413 or 422) whose message names the value and the limit. What the file itself
 is and may declare (format, header sizes) is ``app.mesh_files``'s.
@@ -108,6 +109,44 @@ def _check_strings(value: Any) -> None:
                 item.encode("utf-8")
             except UnicodeEncodeError:
                 raise InvalidInput("metadata contains unpaired UTF-16 surrogates") from None
+
+
+def validated_update(fields: dict[str, Any], max_metadata_bytes: int, max_metadata_depth: int) -> dict[str, Any]:
+    """The fields of a ``PATCH /v1/shapes/{id}`` body, checked as an upload's form fields are.
+
+    ``name`` must be non-empty; ``label`` ``null``/``""`` means none; ``metadata`` ``null`` means ``{}``, and is
+    held to the same size, depth and content limits as an upload's (measured on its compact JSON text).
+    """
+    if not fields:
+        raise InvalidInput("nothing to change: give at least one of name, label, metadata")
+    checked: dict[str, Any] = {}
+    if "name" in fields:
+        name = clean_text(fields["name"], "name")
+        if not name or not name.strip():
+            raise InvalidInput("name may not be empty or null")
+        checked["name"] = name
+    if "label" in fields:
+        checked["label"] = clean_text(fields["label"], "label") or None
+    if "metadata" in fields:
+        metadata = fields["metadata"] or {}
+        depth = _object_depth(metadata)  # before serialising it: json.dumps recurses
+        if depth > max_metadata_depth:
+            raise InvalidInput(f"metadata is nested {depth} levels deep; the limit is {max_metadata_depth}")
+        text = json.dumps(metadata, ensure_ascii=False, separators=(",", ":"))  # NaN kept: parse_metadata refuses it
+        checked["metadata"] = parse_metadata(text, max_metadata_bytes, max_metadata_depth)
+    return checked
+
+
+def _object_depth(value: Any) -> int:
+    """The nesting depth of dicts and lists in a decoded JSON value (as ``json_depth`` counts its text)."""
+    deepest = 0
+    stack = [(value, 1)]
+    while stack:
+        item, depth = stack.pop()
+        if isinstance(item, dict | list):
+            deepest = max(deepest, depth)
+            stack.extend((child, depth + 1) for child in (item.values() if isinstance(item, dict) else item))
+    return deepest
 
 
 def clean_text(value: str | None, field: str, max_length: int = 255) -> str | None:

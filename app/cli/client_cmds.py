@@ -2,20 +2,22 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
+import queue
 import sys
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, TypeVar
+from typing import Annotated, NoReturn, TypeVar
 
 import httpx
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import (
     BarColumn,
     MofNCompleteColumn,
@@ -38,6 +40,13 @@ STATUSES = ("queued", "processing", "ready", "failed")
 # Transient answers an unattended ingestion job should ride out rather than record as failures.
 RETRY_STATUS = frozenset({429, 502, 503, 504})
 RETRIES = 3
+# A labels CSV's header names its columns with one of these (the first one present wins).
+FILE_COLUMNS = ("file", "path", "filename", "name")
+LABEL_COLUMNS = ("label", "class")
+# After Ctrl-C, uploads already sent get this long to finish; the rest are abandoned (their connections closed)
+# and a rerun finds whatever the service stored.
+INTERRUPT_GRACE_S = 1.5
+EXIT_INTERRUPTED = 130  # 128 + SIGINT, what a shell reports for a command stopped by Ctrl-C
 
 console = Console()
 errors = Console(stderr=True)
@@ -55,6 +64,7 @@ def register(app: typer.Typer) -> None:
     app.command("ingest")(ingest)
     app.command("search")(search)
     app.command("status")(status)
+    app.command("update")(update)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -75,32 +85,68 @@ def find_meshes(root: Path) -> list[Path]:
 
 
 def read_labels(path: Path) -> dict[str, str]:
-    """``file,label`` rows (header optional). Keys match by relative path, then file name, then stem."""
-    labels: dict[str, str] = {}
-    with open(path, newline="", encoding="utf-8-sig") as handle:
-        rows = [row for row in csv.reader(handle) if row and any(cell.strip() for cell in row)]
+    """The rows of a labels CSV, file key -> label (an empty label: the file is left unlabelled).
+
+    The first row is a header when it names a column: the file column is ``file``, ``path``, ``filename`` or
+    ``name``, the label column ``label`` or ``class`` (in any order, case-insensitive; with two columns one name is
+    enough). Without a header every row is ``file,label``. Keys are matched by :func:`csv_key`.
+
+    Raises
+    ------
+    ValueError
+        The file cannot be read or decoded, a header of more than two columns names only one of the two, or a
+        row is too short; the message holds the file and the row.
+    """
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as handle:
+            rows = [row for row in csv.reader(handle) if row and any(cell.strip() for cell in row)]
+    except OSError as exc:
+        raise ValueError(f"cannot read the labels file {path}: {exc.strerror or exc}") from None
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise ValueError(f"cannot read the labels file {path} as UTF-8 CSV: {exc}") from None
     if not rows:
-        return labels
-    header = [cell.strip().lower() for cell in rows[0]]
-    file_col, label_col = 0, 1
-    if "label" in header:
-        label_col = header.index("label")
-        file_col = next((header.index(n) for n in ("path", "file", "filename", "name") if n in header), 0)
-        rows = rows[1:]
-    for number, row in enumerate(rows, start=2 if "label" in header else 1):
+        return {}
+    file_col, label_col, first_row = _label_columns(path, [cell.strip().lower() for cell in rows[0]])
+    labels: dict[str, str] = {}
+    for number, row in enumerate(rows[first_row:], start=first_row + 1):
         if len(row) <= max(file_col, label_col):
-            raise typer.BadParameter(
-                f"{path}:{number}: expected `file,label`, got {row!r}", param_hint="--labels"
-            )
+            raise ValueError(f"{path}:{number}: expected a file and a label, got {row!r}")
         labels[row[file_col].strip().replace("\\", "/")] = row[label_col].strip()
     return labels
 
 
-def label_for(path: Path, root: Path, labels: dict[str, str], from_dir: bool) -> str | None:
-    relative = path.relative_to(root).as_posix()
-    for key in (relative, path.name, path.stem):
+def _label_columns(path: Path, header: list[str]) -> tuple[int, int, int]:
+    """(file column, label column, first data row) of a labels CSV whose first row is ``header``."""
+    file_col = next((header.index(n) for n in FILE_COLUMNS if n in header), None)
+    label_col = next((header.index(n) for n in LABEL_COLUMNS if n in header), None)
+    if file_col is None and label_col is None:
+        return 0, 1, 0  # no header: `file,label` rows
+    if len(header) == 2 and file_col is None and label_col is not None:  # one named column of two: the other
+        file_col = 1 - label_col
+    elif len(header) == 2 and label_col is None and file_col is not None:
+        label_col = 1 - file_col
+    if file_col is None or label_col is None or file_col == label_col:
+        raise ValueError(
+            f"{path}: the header {','.join(header)!r} needs a file column ({', '.join(FILE_COLUMNS)}) and a "
+            f"label column ({', '.join(LABEL_COLUMNS)})"
+        )
+    return file_col, label_col, 1
+
+
+def csv_key(path: Path, root: Path, labels: dict[str, str]) -> str | None:
+    """The key of ``labels`` that names ``path``: its path relative to ``root`` (with or without the suffix), then
+    its file name, then its stem."""
+    relative = path.relative_to(root)
+    for key in (relative.as_posix(), relative.with_suffix("").as_posix(), path.name, path.stem):
         if key in labels:
-            return labels[key] or None
+            return key
+    return None
+
+
+def label_for(path: Path, root: Path, labels: dict[str, str], from_dir: bool) -> str | None:
+    key = csv_key(path, root, labels)
+    if key is not None:
+        return labels[key] or None
     if from_dir and path.parent != root:
         return path.parent.name
     return None
@@ -216,8 +262,17 @@ def _ingest_one(
 def ingest(
     directory: Annotated[Path, typer.Argument(help="folder to walk for OFF/OBJ/PLY/STL/GLB/GLTF files")],
     labels: Annotated[
-        Path | None, typer.Option("--labels", help="CSV of `file,label` (file: relative path, name or stem)")
+        Path | None,
+        typer.Option(
+            "--labels",
+            help="CSV of files and labels: a header naming a `file` (or path, filename, name) and a `label` (or "
+            "class) column, or `file,label` rows; a file is named by its relative path, file name or stem",
+        ),
     ] = None,
+    allow_unlabelled: Annotated[
+        bool,
+        typer.Option("--allow-unlabelled", help="upload the files unlabelled when --labels names none of them"),
+    ] = False,
     label_from_dir: Annotated[
         bool,
         typer.Option("--label-from-dir", help="label files by their parent folder when the CSV has none"),
@@ -227,91 +282,217 @@ def ingest(
         int, typer.Option("--concurrency", "-j", min=1, max=64, help="parallel uploads")
     ] = 4,
     wait: Annotated[
-        bool, typer.Option("--wait", help="wait until the workers have processed every upload")
+        bool,
+        typer.Option("--wait", help="wait until every file's shape is processed, those stored before included"),
     ] = False,
     wait_timeout: Annotated[float, typer.Option(help="seconds to wait for processing with --wait")] = 3600.0,
     api_key: ApiKeyOption = None,
 ) -> None:
-    """Upload every mesh under DIRECTORY, skipping stored content, so a rerun resumes where it stopped."""
+    """Upload every mesh under DIRECTORY, skipping stored content, so a rerun resumes where it stopped.
+
+    Ctrl-C stops at once: uploads in flight get a moment to finish, the summary counts what was stored, and the
+    exit status is 130.
+    """
     if not directory.is_dir():
         raise typer.BadParameter(f"{directory} is not a directory", param_hint="DIRECTORY")
-    label_map = read_labels(labels) if labels else {}
-    paths = find_meshes(directory)
+    try:
+        label_map = read_labels(labels) if labels else {}
+    except ValueError as exc:
+        _refuse(str(exc))
+    try:
+        paths = find_meshes(directory)
+    except KeyboardInterrupt:  # a large tree takes a while to walk
+        errors.print("interrupted before uploading anything")
+        raise typer.Exit(EXIT_INTERRUPTED) from None
     if not paths:
         errors.print(f"[yellow]no mesh files ({', '.join(sorted(MESH_SUFFIXES))}) under {directory}[/]")
         raise typer.Exit(0)
+    file_labels = {p: label_for(p, directory, label_map, label_from_dir) for p in paths}
+    _count_labels(file_labels, directory, labels, label_map, allow_unlabelled)
 
     outcomes: list[Outcome] = []
-    with _client(api, api_key) as client:
-        index = _connect(lambda: SkipIndex(client), api)
-        seen: dict[str, Path] = {}
-        lock = threading.Lock()
-        with _progress() as progress, ThreadPoolExecutor(max_workers=concurrency) as pool:
-            task = progress.add_task("uploading", total=len(paths))
-            futures = [
-                pool.submit(
-                    _ingest_one,
-                    client,
-                    index,
-                    p,
-                    label_for(p, directory, label_map, label_from_dir),
-                    seen,
-                    lock,
-                )
-                for p in paths
-            ]
-            for future in as_completed(futures):
-                outcomes.append(future.result())
-                progress.advance(task)
-        if wait:
-            _wait_for_processing(client, outcomes, wait_timeout)
-    _report(outcomes, index.mode, directory)
+    mode, interrupted = "not checked", False
+    with _client(api, api_key) as client:  # closing it drops the connections of uploads abandoned on Ctrl-C
+        try:
+            index = _connect(lambda: SkipIndex(client), api)
+            mode = index.mode
+            interrupted = _upload_all(client, index, file_labels, concurrency, outcomes)
+            if wait and not interrupted:
+                _wait_for_processing(client, outcomes, wait_timeout)
+        except KeyboardInterrupt:
+            interrupted = True
+    _report(outcomes, mode, directory, not_done=len(paths) - len(outcomes) if interrupted else None)
+    if interrupted:
+        raise typer.Exit(EXIT_INTERRUPTED)
     if any(o.kind == "failed" for o in outcomes):
         raise typer.Exit(1)
 
 
+def _refuse(message: str) -> NoReturn:
+    """One line on stderr and exit status 2: the command was not run as given."""
+    errors.print(f"[red]error:[/] {escape(message)}", soft_wrap=True)
+    raise typer.Exit(2)
+
+
+def _count_labels(
+    file_labels: dict[Path, str | None],
+    root: Path,
+    labels_file: Path | None,
+    label_map: dict[str, str],
+    allow_unlabelled: bool,
+) -> None:
+    """Say how many files are labelled before uploading any; refuse when a labels file names none of them (a CSV
+    written for another folder, or a folder one level off, would otherwise store every file unlabelled)."""
+    total = len(file_labels)
+    labelled = sum(label is not None for label in file_labels.values())
+    note = ""
+    if labels_file is not None:
+        matched = {csv_key(path, root, label_map) for path in file_labels} - {None}
+        if not matched and not allow_unlabelled:
+            example = next(iter(file_labels)).relative_to(root).as_posix()
+            first = f", its first row names {next(iter(label_map))!r}" if label_map else ", it has no rows"
+            _refuse(
+                f"{labels_file} names none of the {total} mesh files under {root} (a row names a file by its path "
+                f"relative to {root}, its file name or its stem, e.g. {example!r}{first}); "
+                "pass --allow-unlabelled to upload them unlabelled"
+            )
+        if len(label_map) > len(matched):
+            note = f"; {len(label_map) - len(matched)} row(s) of {labels_file.name} name no file here"
+    style = "yellow" if labels_file is not None and labelled < total else "dim"
+    errors.print(
+        f"[{style}]{escape(f'{total} mesh files under {root}: {labelled} labelled, {total - labelled} unlabelled')}"
+        f"{escape(note)}[/]",
+        soft_wrap=True,
+    )
+
+
+def _upload_all(
+    client: Client,
+    index: SkipIndex,
+    file_labels: dict[Path, str | None],
+    concurrency: int,
+    outcomes: list[Outcome],
+) -> bool:
+    """Upload the files on ``concurrency`` threads, appending each file's outcome; True when Ctrl-C stopped it.
+
+    Daemon threads taking files from a queue, not a ``ThreadPoolExecutor``: leaving an executor's ``with`` block
+    (and the interpreter) waits for every file submitted to it, so Ctrl-C went on uploading the whole folder.
+    Here Ctrl-C stops the threads from taking another file, gives the uploads in flight ``INTERRUPT_GRACE_S`` to
+    finish and leaves the rest to the next run.
+    """
+    todo: queue.SimpleQueue[Path] = queue.SimpleQueue()
+    for path in file_labels:
+        todo.put(path)
+    finished: queue.SimpleQueue[Outcome] = queue.SimpleQueue()
+    stop = threading.Event()
+    seen: dict[str, Path] = {}
+    lock = threading.Lock()
+
+    def take_files() -> None:
+        while not stop.is_set():
+            try:
+                path = todo.get_nowait()
+            except queue.Empty:
+                return
+            finished.put(_ingest_one(client, index, path, file_labels[path], seen, lock))
+
+    threads = [
+        threading.Thread(target=take_files, name=f"ingest-{i}", daemon=True)
+        for i in range(min(concurrency, len(file_labels)))
+    ]
+    with _progress() as progress:
+        task = progress.add_task("uploading", total=len(file_labels))
+        try:
+            for thread in threads:
+                thread.start()
+            while len(outcomes) < len(file_labels):
+                try:
+                    outcome = finished.get(timeout=0.2)  # a timed wait, so Ctrl-C is seen at once
+                except queue.Empty:
+                    continue
+                outcomes.append(outcome)
+                progress.advance(task)
+        except KeyboardInterrupt:
+            stop.set()
+            progress.update(task, description="interrupted")
+            _finish_in_flight(threads, finished, outcomes)
+            return True
+    return False
+
+
+def _finish_in_flight(
+    threads: list[threading.Thread], finished: queue.SimpleQueue[Outcome], outcomes: list[Outcome]
+) -> None:
+    deadline = time.monotonic() + INTERRUPT_GRACE_S
+    with contextlib.suppress(KeyboardInterrupt):  # a second Ctrl-C: stop waiting at once
+        while any(thread.is_alive() for thread in threads) and time.monotonic() < deadline:
+            time.sleep(0.05)
+    while True:
+        try:
+            outcomes.append(finished.get_nowait())
+        except queue.Empty:
+            return
+
+
 def _wait_for_processing(client: Client, outcomes: list[Outcome], timeout: float) -> None:
-    pending = {o.shape.id: o for o in outcomes if o.kind == "uploaded" and o.shape and not o.shape.done}
+    """Poll until the shape of every file is ready or failed: this run's uploads and the files skipped as already
+    stored (after an interrupted run, most of those are still queued)."""
+    pending: dict[int, list[Outcome]] = {}
+    for outcome in outcomes:
+        if outcome.kind == "failed" or outcome.shape is None:
+            continue
+        if outcome.shape.done:
+            _settle([outcome], outcome.shape)
+        else:
+            pending.setdefault(outcome.shape.id, []).append(outcome)
     if not pending:
         return
     deadline = time.monotonic() + timeout
     with _progress() as progress:
         task = progress.add_task("processing", total=len(pending))
         while pending:
-            for shape_id, outcome in list(pending.items()):
+            for shape_id, group in list(pending.items()):
                 try:
                     shape = with_retries(lambda sid=shape_id: client.get(sid))  # type: ignore[misc]
                 except ApiError as exc:
-                    outcome.kind, outcome.reason = "failed", describe_failure(exc)
+                    for outcome in group:
+                        outcome.kind, outcome.reason = "failed", describe_failure(exc)
                     pending.pop(shape_id)
                     progress.advance(task)
                     continue
                 if shape.done:
-                    outcome.shape = shape
-                    if shape.status == "failed":
-                        outcome.kind, outcome.reason = (
-                            "failed",
-                            f"processing failed: {shape.error or 'no reason given'}",
-                        )
+                    _settle(group, shape)
                     pending.pop(shape_id)
                     progress.advance(task)
             if pending and time.monotonic() > deadline:
-                for outcome in pending.values():
-                    outcome.kind = "failed"
-                    outcome.reason = (
-                        f"still {outcome.shape.status if outcome.shape else '?'} after {timeout:g} s"
-                    )
+                for group in pending.values():
+                    for outcome in group:
+                        outcome.kind = "failed"
+                        outcome.reason = (
+                            f"still {outcome.shape.status if outcome.shape else '?'} after {timeout:g} s"
+                        )
                 return
             if pending:
                 time.sleep(0.5)
 
 
-def _report(outcomes: list[Outcome], mode: str, root: Path) -> None:
+def _settle(group: list[Outcome], shape: Shape) -> None:
+    """Record a processed shape on the outcomes of its files; a failed one fails them, with the reason."""
+    for outcome in group:
+        outcome.shape = shape
+        if shape.status == "failed":
+            outcome.kind, outcome.reason = "failed", f"processing failed: {shape.error or 'no reason given'}"
+
+
+def _report(outcomes: list[Outcome], mode: str, root: Path, not_done: int | None = None) -> None:
+    """The summary table and the failures; ``not_done`` (after Ctrl-C) counts the files left to a rerun."""
     counts = {kind: sum(o.kind == kind for o in outcomes) for kind in ("uploaded", "skipped", "failed")}
     summary = Table(title="ingest summary", show_header=False, box=None, padding=(0, 2))
     summary.add_row("uploaded", f"[green]{counts['uploaded']}[/]")
     summary.add_row("skipped (already stored)", str(counts["skipped"]))
     summary.add_row("failed", f"[red]{counts['failed']}[/]" if counts["failed"] else "0")
+    if not_done is not None:
+        summary.add_row("not done (interrupted)", f"[yellow]{not_done}[/]")
     summary.add_row("[dim]duplicate check[/]", f"[dim]{mode}[/]")
     console.print(summary)
     failed = sorted((o for o in outcomes if o.kind == "failed"), key=lambda o: str(o.path))
@@ -322,6 +503,8 @@ def _report(outcomes: list[Outcome], mode: str, root: Path) -> None:
         for outcome in failed:
             table.add_row(outcome.path.relative_to(root).as_posix(), outcome.reason)
         console.print(table)
+    if not_done is not None:
+        console.print("[yellow]interrupted:[/] run the same command again to resume (stored files are skipped)")
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -465,3 +648,47 @@ def _connect(call: Callable[[], T], api: str) -> T:
     except WaitTimeout as exc:
         errors.print(f"[red]error:[/] {exc}")
         raise typer.Exit(1) from None
+
+
+# ----------------------------------------------------------------------------------------------------
+# update
+
+
+def update(
+    shape_id: Annotated[int, typer.Argument(min=1, help="the shape's id (as `search` and `ingest` show it)")],
+    label: Annotated[str | None, typer.Option("--label", help="the new label")] = None,
+    clear_label: Annotated[bool, typer.Option("--clear-label", help="remove the label")] = False,
+    name: Annotated[str | None, typer.Option("--name", help="the new name")] = None,
+    metadata: Annotated[
+        str | None, typer.Option("--metadata", help="a JSON object that replaces the stored metadata")
+    ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="print the API's JSON record unchanged")] = False,
+    api: ApiOption = DEFAULT_API,
+    api_key: ApiKeyOption = None,
+) -> None:
+    """Change a stored shape's label, name or metadata (a duplicate upload keeps the stored ones)."""
+    if label is not None and clear_label:
+        raise typer.BadParameter("give --label or --clear-label, not both", param_hint="--label")
+    changes: dict[str, object] = {}
+    if label is not None or clear_label:
+        changes["label"] = label
+    if name is not None:
+        changes["name"] = name
+    if metadata is not None:
+        try:
+            changes["metadata"] = json.loads(metadata)
+        except json.JSONDecodeError as exc:
+            raise typer.BadParameter(f"not JSON: {exc.msg} at position {exc.pos}", param_hint="--metadata") from None
+    if not changes:
+        raise typer.BadParameter("give --label, --clear-label, --name or --metadata", param_hint="SHAPE_ID")
+    with _client(api, api_key) as client:
+        shape = _connect(lambda: client.update_shape(shape_id, **changes), api)  # type: ignore[arg-type]
+    if as_json:
+        sys.stdout.write(json.dumps(shape.raw, indent=2) + "\n")
+        return
+    console.print(
+        f"shape {shape.id} ({shape.status}): name {shape.name!r}, label {shape.label!r}, "
+        f"metadata {json.dumps(shape.metadata or {})}",
+        markup=False,
+        highlight=False,
+    )

@@ -8,6 +8,7 @@ The functions take the request's session and commit it themselves where the flow
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -20,7 +21,7 @@ from app.mesh_files import check_mesh_file
 from app.services import compute
 from app.services.container import Services
 from app.store.blobs import sha256_hex
-from app.store.models import Shape
+from app.store.models import Shape, ShapeStatus
 from app.store.repositories import ShapeRepository
 
 log = logging.getLogger("sparseshape.api")
@@ -28,11 +29,15 @@ log = logging.getLogger("sparseshape.api")
 
 @dataclass(frozen=True)
 class StoredUpload:
-    """The shape an upload names: queued now, or already stored with the same content (``duplicate``)."""
+    """The shape an upload names: queued now, or already stored with the same content (``duplicate``).
+
+    ``note`` says which of the upload's fields a duplicate did not apply (the stored ones are kept).
+    """
 
     shape: Shape
     job_id: int | None
     duplicate: bool
+    note: str | None = None
 
 
 def get_shape(session: Session, shape_id: int) -> Shape:
@@ -40,6 +45,23 @@ def get_shape(session: Session, shape_id: int) -> Shape:
     if shape is None:
         raise NotFound(f"shape {shape_id} not found")
     return shape
+
+
+def catch_up_index(services: Services, shapes: Sequence[Shape]) -> None:
+    """Refresh this process's search index now if it lags a ready shape about to be reported as ready.
+
+    The index polls the database every ``SPARSESHAPE_INDEX_REFRESH_S``: without this, a client that polled a
+    shape until ``ready`` (``upload(wait=True)``, a curl loop) and searched at once could miss it. Now the next
+    search in this API process finds it; another API process within one refresh interval, as before.
+    """
+    snapshot = services.index.snapshot()
+    if any(
+        shape.status == ShapeStatus.READY
+        and shape.params_version == services.params.version
+        and snapshot.position(shape.id) is None
+        for shape in shapes
+    ):
+        services.index.refresh(force=True)
 
 
 def store_upload(
@@ -61,9 +83,10 @@ def store_upload(
     fmt = check_mesh_file(filename, data, services.limits)  # before any parser allocates for what it claims
     sha = sha256_hex(data)
     repo = ShapeRepository(session)
+    given = {"name": name or None, "label": label or None, "metadata_": metadata or None}
     existing = repo.get_by_sha256(sha)
     if existing is not None:
-        return _duplicate(repo, existing)
+        return _duplicate(repo, existing, given)
     session.rollback()  # release SQLite's write lock while the mesh is parsed
 
     sizes = services.pool.run(compute.validate_mesh, data, fmt, services.limits)  # InvalidMeshError -> 422
@@ -88,7 +111,7 @@ def store_upload(
         existing = repo.get_by_sha256(sha)
         if existing is None:
             raise
-        return _duplicate(repo, existing)
+        return _duplicate(repo, existing, given)
     log.info(
         "shape queued",
         extra={"shape_id": shape.id, "job_id": job.id, "format": fmt, "size_bytes": len(data)},
@@ -96,9 +119,44 @@ def store_upload(
     return StoredUpload(shape, job.id, duplicate=False)
 
 
-def _duplicate(repo: ShapeRepository, shape: Shape) -> StoredUpload:
+def _duplicate(repo: ShapeRepository, shape: Shape, given: dict[str, Any]) -> StoredUpload:
     job = repo.latest_job(shape.id)
-    return StoredUpload(shape, job.id if job else None, duplicate=True)
+    return StoredUpload(shape, job.id if job else None, duplicate=True, note=_unapplied(shape, given))
+
+
+def _unapplied(shape: Shape, given: dict[str, Any]) -> str | None:
+    """A note naming the upload's fields that differ from the stored duplicate's (which are kept), or None."""
+    kept = []
+    for field, value in given.items():
+        stored = getattr(shape, field)
+        if value is None or value == stored:
+            continue
+        if field == "metadata_":
+            kept.append("its metadata (this upload's differs)")
+        else:
+            kept.append(f"its {field} {'(none)' if stored is None else repr(stored)} (this upload: {value!r})")
+    if not kept:
+        return None
+    return (
+        f"the same content is already stored as shape {shape.id}, so nothing was changed: kept "
+        f"{', '.join(kept)}; change them with PATCH /v1/shapes/{shape.id}"
+    )
+
+
+def update_shape(services: Services, session: Session, shape_id: int, changes: dict[str, Any]) -> Shape:
+    """Change a shape's ``name``, ``label`` and/or ``metadata`` (validated values; committed).
+
+    This process's search index is refreshed at once, so a search with ``label=`` sees the new label on the
+    next request; other API processes see it within one refresh interval (the row's ``updated_at`` moved).
+    """
+    shape = get_shape(session, shape_id)
+    ShapeRepository(session).update_details(
+        shape, **{("metadata_" if key == "metadata" else key): value for key, value in changes.items()}
+    )
+    session.commit()
+    services.index.refresh(force=True)
+    log.info("shape updated", extra={"shape_id": shape_id, "fields": sorted(changes)})
+    return shape
 
 
 def delete_shape(services: Services, session: Session, shape_id: int) -> None:

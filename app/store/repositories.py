@@ -30,6 +30,19 @@ class ShapeRepository:
         self.session.flush()
         return shape, add_describe_job(self.session, shape.id)
 
+    def update_details(self, shape: Shape, **fields: Any) -> None:
+        """Set the shape's ``name``, ``label`` and/or ``metadata_`` (values validated by the caller).
+
+        An actual change moves ``updated_at`` (the column's ``onupdate``), which is what the search index polls:
+        every API process re-reads the row, label and name included, at its next refresh.
+        """
+        unknown = set(fields) - {"name", "label", "metadata_"}
+        if unknown:
+            raise ValueError(f"only name, label and metadata_ can be updated, got {sorted(unknown)}")
+        for field, value in fields.items():
+            setattr(shape, field, value)
+        self.session.flush()
+
     def page(
         self,
         *,

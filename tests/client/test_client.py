@@ -171,7 +171,7 @@ def test_search_with_a_vertices_faces_pair_sends_ply_and_parses_matches():
         result = client.search((mesh.vertices, mesh.faces), top_k=2, label="x", explain=3)
     assert b'filename="query.ply"' in seen["body"] and b"format binary_little_endian" in seen["body"]
     assert b'name="top_k"\r\n\r\n2' in seen["body"] and b'name="label"\r\n\r\nx' in seen["body"]
-    assert seen["params"] == {"explain": "3"}
+    assert seen["params"] == {} and b'name="explain_shape_id"\r\n\r\n3' in seen["body"]
     assert isinstance(result, SearchResult)
     assert [m.shape_id for m in result.matches] == [3, 1]
     assert isinstance(result.matches[0], Match) and result.matches[0].distance == 0.01
@@ -224,3 +224,82 @@ def test_importing_the_core_does_not_import_the_client_or_httpx():
         [sys.executable, "-c", "import json; " + code], capture_output=True, text=True, check=True
     )
     assert json.loads(out.stdout) == [False, False]
+
+
+# ---- issue 15: bytes without a name, explain=top, update_shape ----------------------------------------------
+
+
+def test_search_with_raw_bytes_needs_no_filename_and_sends_a_name_the_api_sniffs():
+    seen = {}
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        seen["body"] = request.read()
+        return httpx.Response(200, json=SEARCH)
+
+    with make_client(handler) as client:
+        result = client.search(b"OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n", top_k=2)
+        assert [m.shape_id for m in result.matches] == [3, 1]
+        assert b'filename="query"\r\n' in seen["body"]  # no extension: the API detects the format itself
+        client.search(b"ply\n", filename="q.ply")
+        assert b'filename="q.ply"' in seen["body"]
+
+
+@pytest.mark.parametrize(
+    ("explain", "field"), [("top", b'name="explain"\r\n\r\ntop'), (5, b'name="explain_shape_id"\r\n\r\n5')]
+)
+def test_search_explain_sends_top_or_a_shape_id_by_name(explain, field):
+    seen = {}
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        seen["body"], seen["params"] = request.read(), dict(request.url.params)
+        return httpx.Response(200, json=SEARCH)
+
+    with make_client(handler) as client:
+        client.search(b"OFF\n", explain=explain)
+    assert field in seen["body"] and seen["params"] == {}
+
+
+@pytest.mark.parametrize("explain", [True, "best", "1"])
+def test_search_explain_that_is_neither_top_nor_an_id_is_refused_before_sending(explain):
+    with make_client(lambda r: httpx.Response(500)) as client, pytest.raises(ValueError, match="'top'"):
+        client.search(b"OFF\n", explain=explain)
+
+
+def test_update_shape_patches_only_the_given_fields():
+    sent = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        sent.append((request.method, request.url.path, json.loads(request.read())))
+        return httpx.Response(200, json={**RECORD, "label": "lion"})
+
+    with make_client(handler) as client:
+        shape = client.update_shape(7, label="lion")
+        client.update_shape(7, label=None, metadata={"a": 1})
+        client.update_shape(7, name="leo")
+        with pytest.raises(ValueError, match="at least one"):
+            client.update_shape(7)
+    assert isinstance(shape, Shape) and shape.label == "lion"
+    assert sent == [
+        ("PATCH", "/v1/shapes/7", {"label": "lion"}),
+        ("PATCH", "/v1/shapes/7", {"label": None, "metadata": {"a": 1}}),
+        ("PATCH", "/v1/shapes/7", {"name": "leo"}),
+    ]
+
+
+def test_a_duplicate_upload_carries_the_note():
+    note = "the same content is already stored as shape 7, so nothing was changed"
+    with make_client(lambda r: httpx.Response(200, json={**RECORD, "duplicate": True, "note": note})) as client:
+        shape = client.upload(b"OFF\n", filename="x.off", label="lion")
+    assert shape.duplicate and shape.note == note
+
+
+def test_similar_passes_label():
+    seen = {}
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        seen["params"] = dict(request.url.params)
+        return httpx.Response(200, json=SEARCH)
+
+    with make_client(handler) as client:
+        client.similar(3, top_k=2, label="cat")
+    assert seen["params"] == {"top_k": "2", "label": "cat"}

@@ -173,7 +173,7 @@ def test_an_expired_handle_falls_back_to_searching_again(page, e2e_service, tmp_
     page.set_input_files("#search-input", str(query))
     page.wait_for_selector("#query-viewer[data-heat='1']", timeout=120_000)
     posts = [q for method, path, q in sent if method == "POST" and path == "/v1/search"]
-    assert _explains_by_handle(sent) == 1 and len(posts) == 2 and posts[1].startswith("explain="), sent
+    assert _explains_by_handle(sent) == 1 and len(posts) == 2 and posts[1].startswith("explain_shape_id="), sent
     assert page.errors == []  # type: ignore[attr-defined]
 
 

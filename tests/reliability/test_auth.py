@@ -21,7 +21,7 @@ from app.store.models import ApiKey
 from tests.conftest import ROOT, mesh_bytes, settings_env
 
 # The write endpoints, by (method, route). A new one must be added here, and so gets tested.
-WRITES = {("POST", "/v1/shapes"), ("DELETE", "/v1/shapes/{shape_id}")}
+WRITES = {("POST", "/v1/shapes"), ("PATCH", "/v1/shapes/{shape_id}"), ("DELETE", "/v1/shapes/{shape_id}")}
 
 
 def _cli(settings, *args: str) -> str:
@@ -52,7 +52,8 @@ def _call(client, method, path, shape_id, headers, variant):
         return client.post(
             path, files={"file": (f"k{variant}.off", mesh_bytes("torus", 30 + variant))}, headers=headers
         )
-    return client.request(method, path.format(shape_id=shape_id), headers=headers)
+    body = {"json": {"label": f"k{variant}"}} if method == "PATCH" else {}
+    return client.request(method, path.format(shape_id=shape_id), headers=headers, **body)
 
 
 @pytest.mark.parametrize("backend", ["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
@@ -75,7 +76,7 @@ def test_keys_table_401_403_and_success_on_every_write(make_settings, backend, c
 
         caplog.set_level(logging.DEBUG)
         shape_id = open_upload.json()["id"]
-        for variant, (method, path) in enumerate(sorted(WRITES)):
+        for variant, (method, path) in enumerate(sorted(WRITES, key=lambda w: (w[0] == "DELETE", w))):  # DELETE last
             none = _call(client, method, path, shape_id, {}, variant)
             assert none.status_code == 401 and none.json()["error"] == "Unauthorized", (method, path, none.text)
             wrong = _call(client, method, path, shape_id, {"Authorization": "Bearer ssk_00000000_nope"}, variant)

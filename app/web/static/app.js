@@ -325,6 +325,7 @@ function heatColors(errors) {
 const state = {
   view: 'library',
   shapes: new Map(),       // id -> record, in the order the API listed them
+  records: new Map(),      // id -> record of a match outside the library listing (for its title)
   nextCursor: null,
   filter: { label: '', status: '' },
   labels: new Set(),
@@ -461,6 +462,31 @@ function renderLibrary() {
   for (const s of state.shapes.values()) counts[s.status] = (counts[s.status] || 0) + 1;
   const parts = Object.entries(counts).map(([k, v]) => `${v} ${k}`);
   $('#library-count').textContent = cards.length ? `${cards.length}${state.nextCursor ? '+' : ''} shown · ${parts.join(' · ')}` : '';
+}
+
+// A stored shape in a title, where no label pill stands beside it: its label, and its file name when the name is only
+// the file's stem (shapes named 2.off, 3.off, … gave titles like "#4 2").
+function shapeTitle(shape) {
+  const { name, label, filename } = shape;
+  const stem = filename ? filename.replace(/\.[^.]*$/, '') : null;
+  const what = filename && (!name || name === stem) ? filename
+    : name && filename ? `${name} (${filename})` : name || filename || `shape ${shape.shape_id ?? shape.id}`;
+  return label ? `${label} · ${what}` : what;
+}
+
+// The record of a match, from the library listing or fetched once (a match may be outside the page loaded so far).
+async function matchRecord(shapeId) {
+  const known = state.shapes.get(shapeId) || state.records.get(shapeId);
+  if (known) return known;
+  const record = await api(`/v1/shapes/${encodeURIComponent(shapeId)}`);
+  state.records.set(shapeId, record);
+  return record;
+}
+
+// A match's title (label · file name), from the search result and the record when it is known.
+function matchTitle(match, shapeId) {
+  const known = state.shapes.get(shapeId) || state.records.get(shapeId);
+  return shapeTitle({ shape_id: shapeId, ...(known || {}), ...(match || {}), filename: known && known.filename });
 }
 
 function createShapeCard(shape) {
@@ -763,7 +789,11 @@ async function selectMatch(shapeId) {
   state.selected = shapeId;
   const match = state.result.matches.find((m) => String(m.shape_id) === shapeId);
   document.querySelectorAll('#matches .match').forEach((m) => m.classList.toggle('selected', m.dataset.shapeId === shapeId));
-  $('#match-title').textContent = match ? `#${match.rank} ${match.name || shapeId}` : shapeId;
+  const showTitle = () => { $('#match-title').textContent = `${match ? `#${match.rank} ` : ''}${matchTitle(match, shapeId)}`; };
+  showTitle();
+  if (!state.shapes.has(shapeId) && !state.records.has(shapeId)) {
+    matchRecord(shapeId).then(() => { if (token === state.selectToken) showTitle(); }).catch(() => {}); // the name alone
+  }
   $('#match-placeholder').hidden = true;
   $('#match-reset').hidden = false;
   facts($('#match-facts'), [
@@ -792,7 +822,7 @@ async function loadMatchMesh(shapeId, token) {
 
 // The query's cleaned mesh and each vertex's error under the match's dictionary. The search kept the query under
 // result.query_handle, so this costs the server one scoring and no upload; when the handle is unknown (expired, or
-// answered by another server process: 404), the search is re-run with explain=<match> as before.
+// answered by another server process: 404), the search is re-run with explain_shape_id=<match> as before.
 async function fetchExplain(shapeId) {
   const result = state.result;
   if (result && result.query_handle) {
@@ -803,7 +833,7 @@ async function fetchExplain(shapeId) {
       result.query_handle = null;
     }
   }
-  const again = await api(`/v1/search?explain=${encodeURIComponent(shapeId)}`, { method: 'POST', body: searchForm() });
+  const again = await api(`/v1/search?explain_shape_id=${encodeURIComponent(shapeId)}`, { method: 'POST', body: searchForm() });
   if (result && state.result === result) result.query_handle = again.query_handle || null;
   return again.explain;
 }
@@ -825,7 +855,7 @@ async function loadExplain(shapeId, token) {
     $('.legend-excluded').hidden = heat.excluded === 0;
     $('.legend-excluded').lastChild.textContent = `excluded: ${fmtInt(heat.excluded)} boundary vert${heat.excluded === 1 ? 'ex' : 'ices'}`;
     const match = state.result.matches.find((m) => String(m.shape_id) === shapeId);
-    $('#query-title').textContent = `${state.query.name}  ·  explained by ${match ? match.name || shapeId : shapeId}`;
+    $('#query-title').textContent = `${state.query.name}  —  explained by ${matchTitle(match, shapeId)}`;
   } catch (err) {
     if (token !== state.selectToken) return;
     showError(err, 'Could not compute the heat map');
@@ -841,7 +871,7 @@ async function loadExplain(shapeId, token) {
 
 // "Find similar" from a library card: the stored shape is the query; no file, so no heat map.
 function searchSimilar(shape) {
-  state.query = { shapeId: shape.id, name: shape.name || shape.id };
+  state.query = { shapeId: shape.id, name: shapeTitle(shape) };
   location.hash = '#search';
   $('#search-drop-title').textContent = `Similar to “${state.query.name}” — or drop a query mesh`;
   $('#query-title').textContent = state.query.name;
