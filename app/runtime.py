@@ -1,4 +1,5 @@
-"""The one process setup for processes that compute on untrusted meshes (API query children, workers).
+"""The one process setup for processes that compute on untrusted meshes (API query children, workers), and
+their memory ceiling (`limit_address_space`).
 
 Three steps, in this order: pin the thread-count variables (before numpy/numba are imported), limit the
 BLAS/OpenMP/numba pools that are already loaded, and cap the decoders that parse untrusted files. This module
@@ -71,3 +72,13 @@ def prepare_compute_process(preload: tuple[str, ...] = ()) -> None:
         importlib.import_module(module)
     harden_decoders()
     pin_loaded_libraries()
+
+
+def limit_address_space(memory_mb: int) -> None:
+    """Cap this process's address space at ``memory_mb`` MB (``RLIMIT_AS``; 0: no cap). An allocation past it
+    raises ``MemoryError`` in numpy/scipy/numba instead of the kernel's OOM killer taking whatever it picks."""
+    import resource
+
+    if memory_mb > 0:
+        ceiling = memory_mb * 1024 * 1024
+        resource.setrlimit(resource.RLIMIT_AS, (ceiling, ceiling))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import faulthandler
+import gc
 import logging
 import multiprocessing
 import os
@@ -35,6 +36,14 @@ class WorkerShutdown(BaseException):
     """Raised inside a running job by SIGTERM/SIGINT: the job is released back to the queue."""
 
 
+class JobOverTime(BaseException):
+    """Raised inside a running job by SIGALRM after ``SPARSESHAPE_JOB_TIMEOUT_S``: the job fails with the reason.
+
+    A BaseException, like ``WorkerShutdown``, so that no ``except Exception`` in a runner swallows it. Python runs
+    the handler between bytecodes: a long native call (a sparse factorization) finishes first.
+    """
+
+
 class Worker:
     """One single-threaded worker; ``run_forever`` until SIGTERM/SIGINT (or ``max_jobs`` for tests).
 
@@ -53,11 +62,14 @@ class Worker:
         self.interruptible = False
         self.job_started = time.perf_counter()
         self._database_failures = 0
+        self._time_budget = False  # SIGALRM handled (main thread only): jobs get SPARSESHAPE_JOB_TIMEOUT_S
 
     # signals ----------------------------------------------------------------------------------------------
     def install_signal_handlers(self) -> None:
         signal.signal(signal.SIGTERM, self._on_signal)
         signal.signal(signal.SIGINT, self._on_signal)
+        signal.signal(signal.SIGALRM, self._on_alarm)
+        self._time_budget = self.settings.job_timeout_s > 0
 
     def _on_signal(self, signum: int, _frame: Any) -> None:
         log.info("worker %s: signal %s, stopping", self.owner, signum)
@@ -65,6 +77,11 @@ class Worker:
         if self.interruptible:
             self.interruptible = False
             raise WorkerShutdown
+
+    def _on_alarm(self, _signum: int, _frame: Any) -> None:
+        if self.interruptible:  # not while the results are being committed
+            self.interruptible = False
+            raise JobOverTime
 
     # loop -------------------------------------------------------------------------------------------------
     def run_forever(self, max_jobs: int | None = None) -> None:
@@ -127,6 +144,13 @@ class Worker:
             self._run_interruptibly(runner, job)
         except WorkerShutdown:
             self._release(job)
+        except JobOverTime:
+            budget = self.settings.job_timeout_s
+            self._reject(job, f"describing took longer than {budget:g} s (SPARSESHAPE_JOB_TIMEOUT_S); stopped")
+        except MemoryError:  # over the worker's ceiling: a retry would hit it again
+            gc.collect()
+            ceiling = self.settings.job_memory_mb
+            self._reject(job, f"describing needs more than {ceiling} MB (SPARSESHAPE_JOB_MEMORY_MB)")
         except LeaseLost as exc:
             log.warning("job %s: %s; results discarded", job.id, exc)
         except ShapeError as exc:
@@ -144,9 +168,13 @@ class Worker:
         try:
             if self.stopping:  # the signal came between the claim and here
                 raise WorkerShutdown
+            if self._time_budget:
+                signal.setitimer(signal.ITIMER_REAL, self.settings.job_timeout_s)
             runner(self.context, job)
         finally:
             self.interruptible = False
+            if self._time_budget:
+                signal.setitimer(signal.ITIMER_REAL, 0)
 
     def _elapsed(self) -> float:
         return time.perf_counter() - self.job_started
@@ -218,9 +246,11 @@ def worker_process(runners: Mapping[str, JobRunner] | None = None) -> None:
     """Entry point of one worker process (settings from the environment; ``runners`` as for ``Worker``).
 
     With the default runners it describes a small mesh first (`workers.describe.warm_up`), before claiming a job,
-    so that no job's stored timings include the kernels' compilation.
+    so that no job's stored timings include the kernels' compilation. Then the process's address space is capped
+    at ``SPARSESHAPE_JOB_MEMORY_MB``: a job over it fails with the reason and the worker goes on (jobs run in
+    this process; a ``MemoryError`` unwinds only the job's frames).
     """
-    from app.runtime import prepare_compute_process
+    from app.runtime import limit_address_space, prepare_compute_process
 
     prepare_compute_process(preload=("trimesh",))  # trimesh loaded once at start, not inside the first job
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1 <pid>`: dump every thread's stack
@@ -230,6 +260,8 @@ def worker_process(runners: Mapping[str, JobRunner] | None = None) -> None:
         seconds = warm_up(settings.params())
         if seconds is not None:
             log.info("kernels ready", extra={"warm_up_s": round(seconds, 3)})
+    # After the warm-up's imports and compilation: the ceiling bounds what a job adds (docs/reliability.md)
+    limit_address_space(settings.job_memory_mb)
     worker = Worker(settings, runners)
     worker.install_signal_handlers()
     try:

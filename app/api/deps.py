@@ -1,18 +1,23 @@
 """Request dependencies: the services container (``app.services.container``), the one session dependency,
-path parameters, write and search access."""
+path parameters, write and search access, fairness between clients."""
 
 from __future__ import annotations
 
+import hashlib
 import hmac
-from collections.abc import Iterator
+import threading
+from collections.abc import AsyncIterator, Iterator
 from typing import Annotated
 
-from fastapi import Depends, Path, Request
+from fastapi import Depends, FastAPI, Path, Request
 from sqlalchemy.orm import Session
+from starlette.concurrency import run_in_threadpool
 
 from app.api.schemas import ErrorBody
-from app.errors import Forbidden, Unauthorized
+from app.errors import Forbidden, OverBudget, TooManyRequests, Unauthorized
 from app.services.container import Services
+from app.services.fairness import TokenBuckets, client_of, current_client
+from app.settings import Settings
 from app.store.keys import ApiKeyRepository, KeyCheck
 
 WRITE_METHODS = frozenset({"POST", "PUT", "PATCH", "DELETE"})
@@ -61,9 +66,9 @@ def check_api_key(request: Request, services: Services) -> None:
     is never logged (nor is the Authorization header).
     """
     env_keys = services.settings.api_keys
-    scheme, _, token = request.headers.get("authorization", "").partition(" ")
-    token = token.strip() if scheme.lower() == "bearer" else ""
+    token = _bearer(request)
     if token and any(hmac.compare_digest(token.encode(), key.encode()) for key in env_keys):
+        request.state.key_id = _env_key_id(token)
         return
     with services.reader() as session:
         repo = ApiKeyRepository(session)
@@ -71,6 +76,7 @@ def check_api_key(request: Request, services: Services) -> None:
             return  # keys are off: the embedded local default
         outcome = repo.check(token) if token else KeyCheck.UNKNOWN
     if outcome is KeyCheck.VALID:
+        request.state.key_id = token.split("_", 2)[1]
         return
     if outcome is KeyCheck.REVOKED:
         raise Forbidden("this API key has been revoked")
@@ -89,3 +95,66 @@ def require_search_access(request: Request, services: ServicesDep) -> None:
 
 WriteAccess = Depends(require_write_access)
 SearchAccess = Depends(require_search_access)
+
+
+def _bearer(request: Request) -> str:
+    scheme, _, token = request.headers.get("authorization", "").partition(" ")
+    return token.strip() if scheme.lower() == "bearer" else ""
+
+
+def _env_key_id(token: str) -> str:
+    return "env-" + hashlib.sha256(token.encode()).hexdigest()[:12]  # never the key itself
+
+
+def _valid_key_id(request: Request, services: Services) -> str | None:
+    """The id of the request's API key if it is valid, else None (for a search that did not check it)."""
+    token = _bearer(request)
+    if any(hmac.compare_digest(token.encode(), key.encode()) for key in services.settings.api_keys):
+        return _env_key_id(token)
+    with services.reader() as session:
+        if ApiKeyRepository(session).check(token) is KeyCheck.VALID:
+            return token.split("_", 2)[1]
+    return None
+
+
+_BUCKETS_LOCK = threading.Lock()
+
+
+def _buckets(app: FastAPI, settings: Settings) -> TokenBuckets:
+    with _BUCKETS_LOCK:  # one set of buckets per app (several apps may live in one test process)
+        buckets: TokenBuckets | None = getattr(app.state, "client_buckets", None)
+        if buckets is None:
+            buckets = app.state.client_buckets = TokenBuckets(settings.client_rate_per_s, settings.client_burst)
+        return buckets
+
+
+async def client_fairness(request: Request, services: ServicesDep) -> AsyncIterator[None]:
+    """Searches and uploads: take a token from the client's bucket (429 when empty) and tag the request's
+    query-pool calls with the client (`app.services.fairness`); rejections are counted in ``/metrics``.
+
+    Async, so that ``current_client`` is set in the request's own context, which the route's thread copies.
+    The key id comes from the access check when it ran (``request.state.key_id``), else from checking the key.
+    """
+    key_id = getattr(request.state, "key_id", None)
+    if key_id is None and _bearer(request):
+        key_id = await run_in_threadpool(_valid_key_id, request, services)
+    client = client_of(key_id, request.client.host if request.client else None)
+    rejections = request.app.state.metrics.rejections
+    try:
+        _buckets(request.app, services.settings).take(client)
+    except TooManyRequests as exc:
+        rejections.labels(exc.reason).inc()
+        raise
+    current_client.set(client)  # the request's task context only: no reset needed
+    try:
+        yield
+    except (TooManyRequests, OverBudget) as exc:
+        rejections.labels(exc.reason).inc()
+        raise
+
+
+FAIRNESS_ERRORS: dict[int | str, dict[str, object]] = {
+    413: {"model": ErrorBody, "description": "over a limit (file, counts, or the memory or time to describe it)"},
+    429: {"model": ErrorBody, "description": "over the client's rate or share of the query pool (Retry-After)"},
+}
+Fairness = Depends(client_fairness)

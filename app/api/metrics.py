@@ -1,5 +1,5 @@
-"""/metrics in Prometheus text format: request latency, queue depth and shapes by status, job durations,
-index size. The store figures are read from the database on each scrape, so they cover every worker."""
+"""/metrics in Prometheus text format: request latency, rejections by reason, queue depth and shapes by status,
+job durations, index size. The store figures are read from the database on each scrape, so they cover every worker."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import time
 from collections.abc import Callable, Iterator
 
 from fastapi import APIRouter, Request, Response
-from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Histogram, generate_latest
+from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Histogram, generate_latest
 from prometheus_client.core import GaugeMetricFamily, HistogramMetricFamily
 from prometheus_client.registry import Collector
 from prometheus_client.utils import floatToGoString
@@ -16,6 +16,7 @@ from sqlalchemy import case, func, select
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from app.api.asgi import StatusRecorder
+from app.services.fairness import REJECTION_REASONS
 from app.store.models import Job, JobStatus, Shape, utcnow
 
 router = APIRouter(tags=["health"])
@@ -93,6 +94,14 @@ class Metrics:
             registry=self.registry,
             buckets=(0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30),
         )
+        self.rejections = Counter(
+            "sparseshape_rejections",
+            "Searches and uploads refused by the fairness rules (429) or the query processes' limits (413)",
+            ["reason"],
+            registry=self.registry,
+        )
+        for reason in REJECTION_REASONS:
+            self.rejections.labels(reason)
         self.registry.register(_StoreCollector(services))
 
 

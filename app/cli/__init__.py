@@ -2,7 +2,7 @@
 
 import typer
 
-from app.cli import admin, client_cmds, evaluate, server
+from app.cli import admin, backup, client_cmds, evaluate, server
 
 app = typer.Typer(
     name="sparseshape",
@@ -12,8 +12,8 @@ app = typer.Typer(
 )
 
 # server: serve/worker/migrate; client_cmds: ingest/search/status; evaluate: offline evaluation;
-# admin: keys/requeue/doctor/reindex.
-for _module in (server, client_cmds, evaluate, admin):
+# admin: keys/requeue/doctor/reindex; backup: backup/restore.
+for _module in (server, client_cmds, evaluate, admin, backup):
     _module.register(app)
 
 
