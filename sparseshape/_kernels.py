@@ -462,6 +462,75 @@ def _score_kernel(D64, G, FT, norms2, n, T, errors, n_tasks):  # pragma: no cove
     return totals
 
 
+@njit(parallel=True, nogil=True, cache=True, error_model="numpy")
+def _weighted_score_kernel(D64, FT, norms2, weights, T, n_tasks):  # pragma: no cover - compiled
+    """Weighted greedy-OMP error sums per dictionary, (S,): ``sum_b weights[blk, b] * err[blk, b]``.
+
+    The coarse stage of `sparseshape.cascade`: the same Batch-OMP pass per block as ``_score_kernel`` (whole
+    dictionaries per task, each Gram matrix computed in its task), each lane's error weighted. Padded lanes
+    carry weight 0. The sums run over the blocks in order, so the bytes do not depend on the thread count.
+    """
+    S, d, K = D64.shape
+    n_blocks = FT.shape[0]
+    totals = np.zeros(S)
+    n_tasks = min(S, n_tasks)
+    for task in prange(n_tasks):
+        ws = _workspace(K, T)
+        err = ws[6]
+        lo, hi = _task_range(task, n_tasks, S)
+        for s in range(lo, hi):
+            Gs = _gram(D64[s])
+            acc = 0.0
+            for blk in range(n_blocks):
+                _omp_block(D64[s], Gs, FT[blk], norms2[blk], T, ws, False)
+                wb = weights[blk]
+                for b in range(BLOCK):
+                    acc += wb[b] * err[b]
+            totals[s] = acc
+    return totals
+
+
+@njit(cache=True, error_model="numpy")
+def _farthest_rows(X, budget, first):  # pragma: no cover - compiled
+    """Greedy farthest-point sampling of the rows of ``X`` (n, d) in Euclidean distance, from row ``first``.
+
+    Returns ``taken`` (m,) int64 in the order taken, m <= ``budget`` (fewer when every row coincides with a taken
+    one), and ``owner`` (n,) int64: for each row, the position in ``taken`` of its nearest taken row (the earliest
+    taken among exact ties). Each next row is the one farthest from those taken, the lowest index among ties.
+    O(m n d).
+    """
+    n, d = X.shape
+    taken = np.empty(min(budget, n), dtype=np.int64)
+    owner = np.zeros(n, dtype=np.int64)
+    nearest2 = np.empty(n)
+    taken[0] = first
+    for i in range(n):
+        acc = 0.0
+        for t in range(d):
+            diff = X[i, t] - X[first, t]
+            acc += diff * diff
+        nearest2[i] = acc
+    m = 1
+    while m < taken.shape[0]:
+        far = 0
+        for i in range(1, n):
+            if nearest2[i] > nearest2[far]:
+                far = i
+        if not nearest2[far] > 0.0:
+            break
+        taken[m] = far
+        for i in range(n):
+            acc = 0.0
+            for t in range(d):
+                diff = X[i, t] - X[far, t]
+                acc += diff * diff
+            if acc < nearest2[i]:
+                nearest2[i] = acc
+                owner[i] = m
+        m += 1
+    return taken[:m], owner
+
+
 # ----------------------------------------------------------------------------------------------------------
 # K-SVD
 
