@@ -141,7 +141,9 @@ def _install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(AppError)
     async def _app_error(_request: Request, exc: AppError) -> JSONResponse:
-        return JSONResponse(error_body(type(exc).__name__, exc.message), status_code=exc.status_code)
+        return JSONResponse(
+            error_body(type(exc).__name__, exc.message), status_code=exc.status_code, headers=exc.headers
+        )
 
     @app.exception_handler(ShapeError)
     async def _shape_error(_request: Request, exc: ShapeError) -> JSONResponse:

@@ -53,6 +53,9 @@ class Settings(BaseSettings):
 
     # search index
     index_refresh_s: float = 0.5
+    # Libraries of at most this many searchable shapes (after a label filter) are scored exhaustively; above,
+    # coarse-to-fine (`sparseshape.cascade`, docs/method.md §5): the same top results, in a fraction of the time.
+    exhaustive_up_to: int = 5_000
 
     # workers
     worker_concurrency: int = 1
@@ -65,6 +68,19 @@ class Settings(BaseSettings):
     # Keys created with `sparseshape keys create` (hashed in the api_keys table) turn the check on as well.
     api_keys: Annotated[list[str], NoDecode] = Field(default_factory=list)
     auth_search: bool = False  # also require a key for POST /v1/search and /similar when keys are on
+
+    # hard limits in the processes that describe (issue 16; docs/reliability.md has the measurements). A query
+    # child or a worker over its address-space ceiling (RLIMIT_AS) fails that query (413) or job (failed) only;
+    # 0 turns a ceiling off. numba/LLVM and BLAS reserve address space: the ceiling is virtual, not resident.
+    query_memory_mb: int = 8_192  # measured peak at 500k vertices: 5247 MB
+    job_memory_mb: int = 8_192  # measured peak of describe() at 500k vertices: 5095 MB
+    job_timeout_s: float = 1_800.0  # a job still describing after this fails with the reason (0: no budget)
+
+    # fairness between clients (issue 16), per API process: a client is its API key, else its address
+    client_max_inflight: int = 2  # query describes of one client running at once in the query pool
+    client_max_queued: int = 8  # of one client waiting for the pool, in arrival order; beyond: 429
+    client_rate_per_s: float = 50.0  # token bucket for searches and uploads (0: no rate limit)
+    client_burst: int = 100
 
     log_level: LogLevel = "INFO"
     log_format: LogFormat = "json"
@@ -94,6 +110,15 @@ class Settings(BaseSettings):
     def _check(self) -> Settings:
         if self.query_pool_size < 1 or self.worker_concurrency < 1:
             raise ValueError("query_pool_size and worker_concurrency must be >= 1")
+        if self.client_max_inflight < 1 or self.client_max_queued < 0 or self.client_burst < 1:
+            raise ValueError(
+                "SPARSESHAPE_CLIENT_MAX_INFLIGHT and SPARSESHAPE_CLIENT_BURST must be >= 1, "
+                "SPARSESHAPE_CLIENT_MAX_QUEUED >= 0"
+            )
+        if min(self.query_memory_mb, self.job_memory_mb, self.job_timeout_s, self.client_rate_per_s) < 0:
+            raise ValueError("memory ceilings, SPARSESHAPE_JOB_TIMEOUT_S and _CLIENT_RATE_PER_S must be >= 0")
+        if self.exhaustive_up_to < 0:
+            raise ValueError(f"SPARSESHAPE_EXHAUSTIVE_UP_TO must be >= 0, got {self.exhaustive_up_to}")
         return self
 
     @property

@@ -16,7 +16,7 @@ from app.store.shapes import ShapeResults, mark_ready
 from workers.context import JobContext, LeaseLost
 
 if TYPE_CHECKING:
-    from sparseshape import Params, ShapeDescription
+    from sparseshape import Mesh, Params, ShapeDescription
 
 log = logging.getLogger("sparseshape.worker")
 
@@ -37,6 +37,9 @@ def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
     if description.dictionary is None:
         raise RuntimeError("describe() returned no dictionary")
     dictionary = description.dictionary
+    started = time.perf_counter()
+    bof = bag_of_features_or_none(mesh, description, params)
+    bof_s = time.perf_counter() - started
 
     descriptors_key = ctx.blobs.put_arrays(
         descriptors=np.asarray(description.descriptors, dtype=np.float32),
@@ -49,16 +52,40 @@ def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
     thumbnail_key = ctx.blobs.put(thumbnail) if thumbnail else None
 
     results = _results(description, descriptors_key, mesh_key, thumbnail_key)
+    if bof is not None:
+        results.timings["bof"] = round(bof_s, 4)
 
     def write(session: Session) -> None:  # ctx.complete runs it in the transaction that marks the job done
         mark_ready(session, shape_id, results)
-        ShapeRepository(session).put_dictionary(shape_id, results.params_version, dictionary, results.training_error)
+        ShapeRepository(session).put_dictionary(
+            shape_id, results.params_version, dictionary, results.training_error, bof=bof
+        )
 
     try:
         ctx.complete(job, write)
     except LeaseLost:
         _discard_if_deleted(ctx, job, [descriptors_key, mesh_key, thumbnail_key])
         raise
+
+
+def bag_of_features_or_none(mesh: Mesh, description: ShapeDescription, params: Params) -> np.ndarray | None:
+    """The shape's HKS bag-of-features (`sparseshape.bof`) when its preset's ranking fuses complete queries and it
+    has no boundary (only such queries are fused); otherwise None, and it ranks by eq. 9 alone.
+
+    A second eigen solve next to describe's (``describe`` does not return its eigenpairs). A spectrum that fails
+    here stores no histogram rather than failing a shape whose description succeeded.
+    """
+    from sparseshape import SpectrumError
+    from sparseshape.bof import global_features
+    from sparseshape.ranking import PRESET_RANKINGS
+
+    if description.boundary_vertices_excluded or not PRESET_RANKINGS[params.preset].fuses(has_boundary=False):
+        return None
+    try:
+        return global_features(mesh, params.laplacian)
+    except SpectrumError:
+        log.warning("no bag-of-features for this shape: its spectrum failed", exc_info=True)
+        return None
 
 
 def warm_up(params: Params) -> float | None:

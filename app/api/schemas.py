@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -198,6 +198,15 @@ class SearchResponse(BaseModel):
         "GET /v1/search/{query_handle}/explain/{shape_id} (short-lived, this API process only; "
         "none for /similar or a query too large to keep)",
     )
+    ranking: Literal["fused", "raw"] = Field(
+        default="raw",
+        description="what the matches are ordered by: 'fused', for a query without boundary under a preset that "
+        "fuses (robust), a late fusion of eq. 9 with an HKS bag-of-features distance, each standardised over the "
+        "candidates; 'raw', eq. 9 alone. A match's distance is eq. 9 either way",
+    )
+    ranking_reason: str | None = Field(
+        default=None, description="why a query the preset would fuse was ranked raw (absent otherwise)"
+    )
 
     @classmethod
     def of(cls, result: SearchResult) -> SearchResponse:
@@ -209,6 +218,8 @@ class SearchResponse(BaseModel):
             timing_ms=result.timing_ms,
             explain=Explain.of(result.explain) if result.explain is not None else None,
             query_handle=result.query_handle,
+            ranking="fused" if result.ranking == "fused" else "raw",
+            ranking_reason=result.ranking_reason,
         )
 
 

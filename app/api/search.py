@@ -8,7 +8,7 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, File, Path, Query, UploadFile
 
-from app.api.deps import AUTH_ERRORS, SearchAccess, ServicesDep, SessionDep, ShapeId
+from app.api.deps import AUTH_ERRORS, FAIRNESS_ERRORS, Fairness, SearchAccess, ServicesDep, SessionDep, ShapeId
 from app.api.params import LABEL_HELP, TOP_K_HELP, UploadSearchParams, search_params
 from app.api.schemas import ErrorBody, Explain, SearchResponse
 from app.api.uploads import read_mesh_upload
@@ -19,6 +19,7 @@ router = APIRouter(tags=["search"])
 _ERRORS: dict[int | str, dict[str, Any]] = {
     **{code: {"model": ErrorBody} for code in (404, 409, 413, 415, 422, 503)},
     **AUTH_ERRORS,  # only with SPARSESHAPE_AUTH_SEARCH
+    **FAIRNESS_ERRORS,
 }
 QueryHandle = Annotated[
     str,
@@ -31,7 +32,9 @@ QueryHandle = Annotated[
 ]
 
 
-@router.post("/v1/search", response_model=SearchResponse, responses=_ERRORS, dependencies=[SearchAccess])
+@router.post(
+    "/v1/search", response_model=SearchResponse, responses=_ERRORS, dependencies=[SearchAccess, Fairness]
+)
 def search(
     services: ServicesDep,
     file: Annotated[UploadFile, File(description="the query mesh (full or partial)")],
@@ -84,7 +87,7 @@ def explain_match(services: ServicesDep, handle: QueryHandle, shape_id: ShapeId)
     "/v1/shapes/{shape_id}/similar",
     response_model=SearchResponse,
     responses=_ERRORS,
-    dependencies=[SearchAccess],
+    dependencies=[SearchAccess, Fairness],
 )
 def similar(
     services: ServicesDep,

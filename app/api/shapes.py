@@ -9,7 +9,7 @@ import numpy as np
 from fastapi import APIRouter, File, Form, Query, Response, UploadFile
 from fastapi.responses import JSONResponse
 
-from app.api.deps import AUTH_ERRORS, ServicesDep, SessionDep, ShapeId, WriteAccess
+from app.api.deps import AUTH_ERRORS, Fairness, ServicesDep, SessionDep, ShapeId, WriteAccess
 from app.api.schemas import ErrorBody, MeshBody, ShapePage, ShapeRecord, ShapeUpdate
 from app.api.uploads import clean_text, parse_metadata, read_mesh_upload, validated_update
 from app.errors import InvalidInput, NotFound
@@ -27,7 +27,7 @@ _MEDIA_TYPES = {"glb": "model/gltf-binary", "gltf": "model/gltf+json", "stl": "m
     "",
     status_code=202,
     response_model=ShapeRecord,
-    dependencies=[WriteAccess],
+    dependencies=[WriteAccess, Fairness],
     responses={
         200: {
             "model": ShapeRecord,
@@ -35,12 +35,16 @@ _MEDIA_TYPES = {"glb": "model/gltf-binary", "gltf": "model/gltf+json", "stl": "m
             "metadata are kept, and `note` says which of this upload's differ",
         },
         **AUTH_ERRORS,
-        413: {"model": ErrorBody, "description": "file, body, vertices or faces over the limit"},
+        413: {
+            "model": ErrorBody,
+            "description": "file, body, vertices or faces over the limit, or parsing over its memory or time",
+        },
         415: {
             "model": ErrorBody,
             "description": "unknown format, archive, or content contradicting the name",
         },
         422: {"model": ErrorBody, "description": "unreadable mesh, bad metadata or form fields"},
+        429: {"model": ErrorBody, "description": "over the client's rate or share of the parsing pool"},
         503: {"model": ErrorBody, "description": "the parsing pool is saturated"},
     },
 )

@@ -162,7 +162,9 @@ def reindex(
     wait: Annotated[bool, typer.Option(help="wait for the workers and show progress")] = True,
     timeout_s: Annotated[float, typer.Option(help="give up waiting after this long")] = 24 * 3600.0,
 ) -> None:
-    """Queue describe jobs for shapes whose params_version differs from the target, and wait for them.
+    """Queue describe jobs for shapes whose params_version differs from the target, and wait for them. Under a
+    preset that fuses complete queries, also for complete shapes at the target stored without a bag-of-features
+    (described before it existed): until then a complete query is ranked by eq. 9 alone.
 
     Resumable: a rerun skips shapes already at the target and waits on jobs already queued. The workers
     describe with their own SPARSESHAPE_PRESET, which must be the target; the API serves only dictionaries of
@@ -173,7 +175,8 @@ def reindex(
     from app.settings import _params
     from app.store.db import transaction
     from app.store.jobs import enqueue_describe
-    from app.store.models import Shape, ShapeStatus
+    from app.store.models import Dictionary, Shape, ShapeStatus
+    from sparseshape.ranking import PRESET_RANKINGS
 
     settings, engine, writer = _services()
     if preset is not None and preset != settings.preset:
@@ -189,6 +192,9 @@ def reindex(
     if include_failed:
         statuses.append(ShapeStatus.FAILED)
     stale = or_(Shape.params_version.is_(None), Shape.params_version != target)
+    if PRESET_RANKINGS[preset or settings.preset].fuses(has_boundary=False):
+        no_bof = select(Dictionary.shape_id).where(Dictionary.params_version == target, Dictionary.bof.is_(None))
+        stale = or_(stale, (Shape.boundary_vertices_excluded == 0) & Shape.id.in_(no_bof))
     with transaction(writer) as session:
         ids = list(session.scalars(select(Shape.id).where(stale, Shape.status.in_(statuses)).order_by(Shape.id)))
         jobs, queued = [], 0

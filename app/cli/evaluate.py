@@ -68,6 +68,14 @@ def evaluate(
             "--set min_piece_share=0.02 --set cap_holes=false ('none' for None).",
         ),
     ] = None,
+    rank: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--rank",
+            help="Override one field of how ours ranks (the preset's sparseshape.ranking.Ranking), FIELD=VALUE "
+            "(repeatable), e.g. --rank fusion=0 --rank calibration=znorm --rank scope=all --rank trim=0.8.",
+        ),
+    ] = None,
     seed: Annotated[int, typer.Option(help="Seeds the query shapes, their cuts and the bootstrap.")] = 0,
     resamples: Annotated[int, typer.Option(min=1, help="Bootstrap resamples for NN/FT/ST intervals.")] = 2000,
     sweep: Annotated[bool, typer.Option("--sweep/--no-sweep", help="Sparsity / dictionary-size sweep.")] = False,
@@ -92,6 +100,7 @@ def evaluate(
 
     from sparseshape import PRESETS
     from sparseshape import evaluation as engine
+    from sparseshape.ranking import PRESET_RANKINGS
 
     console = Console(stderr=True)
     if preset not in PRESETS:
@@ -105,6 +114,7 @@ def evaluate(
     if max_iter is not None:
         params = replace(params, max_iter=max_iter)
     params = _with_overrides(params, set_ or [])
+    ranking = _with_overrides(PRESET_RANKINGS[preset], rank or [], option="--rank")
     try:
         engine.read_dataset(dataset_dir)
     except ValueError as exc:
@@ -124,6 +134,7 @@ def evaluate(
             sweep=sweep,
             sweep_classes=sweep_subset,
             sweep_max_iter=sweep_max_iter,
+            ranking=ranking,
             progress=notify,
         )
     report.command = "sparseshape " + " ".join(shlex.quote(a) for a in sys.argv[1:])
@@ -143,8 +154,8 @@ def evaluate(
     )
 
 
-def _with_overrides(params: Any, assignments: list[str]) -> Any:
-    """``params`` with each ``FIELD=VALUE`` applied, the value parsed as the field's current type."""
+def _with_overrides(params: Any, assignments: list[str], option: str = "--set") -> Any:
+    """``params`` (a dataclass) with each ``FIELD=VALUE`` applied, the value parsed as the field's current type."""
     from dataclasses import fields, replace
 
     known = {f.name for f in fields(params)} - {"preset"}
@@ -153,19 +164,19 @@ def _with_overrides(params: Any, assignments: list[str]) -> Any:
         field_name, sep, text = assignment.partition("=")
         if not sep or field_name not in known:
             raise typer.BadParameter(
-                f"{assignment!r}: expected FIELD=VALUE with FIELD one of {', '.join(sorted(known))}", param_hint="--set"
+                f"{assignment!r}: expected FIELD=VALUE with FIELD one of {', '.join(sorted(known))}", param_hint=option
             )
-        changes[field_name] = _parse_value(text, getattr(params, field_name), field_name)
+        changes[field_name] = _parse_value(text, getattr(params, field_name), field_name, option)
     if not changes:
         return params
     try:
         return replace(params, **changes)
-    except ValueError as exc:  # Params validates its own ranges
-        raise typer.BadParameter(str(exc), param_hint="--set") from exc
+    except ValueError as exc:  # Params and Ranking validate their own ranges
+        raise typer.BadParameter(str(exc), param_hint=option) from exc
 
 
-def _parse_value(text: str, current: Any, field_name: str) -> Any:
-    if text.lower() == "none":
+def _parse_value(text: str, current: Any, field_name: str, option: str = "--set") -> Any:
+    if text.lower() == "none" and not isinstance(current, str):  # a str field's "none" is its value
         return None
     try:
         if isinstance(current, bool):
@@ -178,7 +189,7 @@ def _parse_value(text: str, current: Any, field_name: str) -> Any:
             return float(text)
     except ValueError:
         kind = type(current).__name__
-        raise typer.BadParameter(f"{field_name}={text!r} is not a {kind}", param_hint="--set") from None
+        raise typer.BadParameter(f"{field_name}={text!r} is not a {kind}", param_hint=option) from None
     return text
 
 

@@ -52,6 +52,6 @@ def build_services(settings: Settings) -> Services:
         writer=session_factory(engine, write=True),
         blobs=BlobStore(settings.data_dir),
         index=ShapeIndex(engine, params.version, min_interval_s=settings.index_refresh_s),
-        pool=QueryPool(settings.query_pool_size, settings.query_timeout_s),
-        scorer=Scorer(settings.query_timeout_s),
+        pool=QueryPool.from_settings(settings),
+        scorer=Scorer(settings.query_timeout_s, exhaustive_up_to=settings.exhaustive_up_to),
     )

@@ -120,6 +120,8 @@ class DescribedQuery:
     kept_vertices : ndarray of shape (n,), int64 -- the vertex of each descriptor (boundary and its ring excluded)
     vertices : ndarray of shape (V, 3), float64 -- the cleaned mesh, rounded to 6 decimals (what explain returns)
     faces : ndarray of shape (F, 3), integer
+    bof : ndarray of shape (64,), float32, or None -- the HKS bag-of-features of a query without boundary, when the
+    preset's ranking fuses (`sparseshape.bof`); None otherwise
     """
 
     descriptors: np.ndarray
@@ -128,6 +130,7 @@ class DescribedQuery:
     faces: np.ndarray
     info: QueryInfo
     describe_s: float = 0.0
+    bof: np.ndarray | None = None
 
     @property
     def nbytes(self) -> int:

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from sqlalchemy.orm import Session
 
-from app.errors import Conflict, NotFound
+from app.errors import Conflict, NotFound, ServiceUnavailable
 from app.mesh_files import check_mesh_file
 from app.services import compute
 from app.services.container import Services
@@ -22,8 +22,11 @@ from app.store.index import IndexSnapshot
 from app.store.models import ShapeStatus
 from app.store.repositories import ShapeRepository
 from sparseshape import similarity
+from sparseshape.bof import l1_distances
+from sparseshape.ranking import PRESET_RANKINGS, fuse
 
 EXPIRED = "the query expired; search again"
+EXPLAIN_TOP = "top"  # search_upload's explain: the best match
 
 
 @dataclass(frozen=True)
@@ -59,6 +62,8 @@ class SearchResult:
     timing_ms: dict[str, float]
     explain: Explanation | None = None
     query_handle: str | None = None
+    ranking: str = "raw"  # "fused" (eq. 9 with the bag-of-features, `_ranking_scores`) or "raw" (eq. 9 alone)
+    ranking_reason: str | None = None  # why a query the preset would fuse was ranked raw
 
 
 def search_upload(
@@ -68,11 +73,12 @@ def search_upload(
     filename: str,
     top_k: int,
     label: str | None,
-    explain: int | None,
+    explain: int | str | None,
     started: float | None = None,
 ) -> SearchResult:
     """Rank the searchable shapes (with ``label``, if given) by the mean reconstruction error of the uploaded
-    query's descriptors (eq. 9); with ``explain`` (a shape id), its per-vertex errors too.
+    query's descriptors (eq. 9); with ``explain`` (a shape id, or ``EXPLAIN_TOP``: the best match, if any), its
+    per-vertex errors too.
 
     ``top_k`` and ``label`` are validated form values, ``filename`` harmless. The description is kept under the
     result's ``query_handle`` (None when it is too large to keep). ``NotFound`` when ``explain`` is not
@@ -83,19 +89,25 @@ def search_upload(
     fmt = check_mesh_file(filename, data, services.limits)
     full = services.index.refresh()
     explain_dictionary = None
-    if explain is not None:
+    if isinstance(explain, int):
         full, explain_dictionary = _searchable_dictionary(services, full, explain)
     candidates = full.select(label=label or None)
     described: DescribedQuery = services.pool.run(
         compute.describe_upload, data, fmt, services.params, services.limits
     )
     distances, score_s = services.scorer.score(
-        candidates.dictionaries, described.descriptors, services.params.sparsity
+        candidates.dictionaries, described.descriptors, services.params.sparsity, top_k
     )
     explained = None
-    if explain is not None and explain_dictionary is not None:
+    if isinstance(explain, int) and explain_dictionary is not None:
         explained = _explain(services, described, explain, explain_dictionary)
-    result = _rank(services, candidates, distances, described.describe_s, score_s, top_k, described.info, started)
+    result = _rank(
+        services, candidates, distances, described.describe_s, score_s, top_k, described.info, started,
+        query_bof=described.bof,
+    )
+    if explain == EXPLAIN_TOP and result.matches:  # the best match is known only now
+        best = result.matches[0].shape_id
+        explained = _explain(services, described, best, candidates.dictionaries[candidates.position(best)])
     result.explain = explained
     result.query_handle = services.queries.put(described)
     return result
@@ -123,12 +135,22 @@ def search_similar(
         raise Conflict(f"shape {shape_id} is {shape.status}, not ready")
     descriptors = services.blobs.get_arrays(shape.descriptors_key)["descriptors"]
     info = QueryInfo.of_shape(shape, int(descriptors.shape[0]))
+    complete = shape.boundary_vertices_excluded == 0
     session.close()
     # scored against the shape itself too, then left out of the ranking: excluding it first would copy the
     # whole index (46 MB at 100k shapes) for one row
-    candidates = services.index.refresh().select(label=label or None)
-    distances, score_s = services.scorer.score(candidates.dictionaries, descriptors, services.params.sparsity)
-    return _rank(services, candidates, distances, 0.0, score_s, top_k, info, started, exclude_id=shape_id)
+    snapshot = services.index.refresh()
+    candidates = snapshot.select(label=label or None)
+    # top_k + 1: the shape itself is among the candidates and is dropped in _rank
+    distances, score_s = services.scorer.score(
+        candidates.dictionaries, descriptors, services.params.sparsity, top_k + 1
+    )
+    own = snapshot.position(shape_id)  # its stored histogram, also when another label leaves it out
+    query_bof = snapshot.bof[own] if complete and own is not None else None
+    return _rank(
+        services, candidates, distances, 0.0, score_s, top_k, info, started, exclude_id=shape_id,
+        query_bof=query_bof,
+    )
 
 
 def explain_kept_query(services: Services, *, handle: str, shape_id: int) -> Explanation:
@@ -174,13 +196,17 @@ def _rank(
     query: QueryInfo,
     started: float,
     exclude_id: int | None = None,
+    query_bof: np.ndarray | None = None,
 ) -> SearchResult:
     # a shape deleted while the query was computed must not come back (positions only: no copy of the index)
     eligible = np.isin(candidates.ids, services.index.snapshot().ids)
     if exclude_id is not None:
         eligible &= candidates.ids != exclude_id
     positions = np.flatnonzero(eligible)
-    order = positions[similarity.top_k(distances[positions], candidates.ids[positions], k)]
+    scores, ranking, reason = _ranking_scores(services, candidates, distances, positions, query, query_bof)
+    order = positions[similarity.top_k(scores[positions], candidates.ids[positions], k)]
+    if not np.isfinite(distances[order]).all():  # coarse-to-fine left too few candidates: shapes deleted meanwhile
+        raise ServiceUnavailable("the library changed while the query was scored; search again")
     excluded = exclude_id is not None and candidates.position(exclude_id) is not None
     matches = [
         RankedShape(
@@ -203,4 +229,36 @@ def _rank(
             "score": round(score_s * 1000, 2),
             "total": round((time.perf_counter() - started) * 1000, 2),
         },
+        ranking=ranking,
+        ranking_reason=reason,
     )
+
+
+def _ranking_scores(
+    services: Services,
+    candidates: IndexSnapshot,
+    distances: np.ndarray,
+    positions: np.ndarray,
+    query: QueryInfo,
+    query_bof: np.ndarray | None,
+) -> tuple[np.ndarray, str, str | None]:
+    """What ``positions`` are ranked by: eq. 9 (``"raw"``), or for a complete query under a preset that fuses,
+    ``fuse(eq. 9, L1 bag-of-features distance, fusion)`` over the candidates with a finite distance, each row
+    standardised over them (``"fused"``; +inf elsewhere, as the scorer's non-candidates). The reason, when the
+    preset fuses but this query is ranked raw."""
+    ranking = PRESET_RANKINGS[services.params.preset]
+    if ranking.fusion == 0:
+        return distances, "raw", None
+    if not ranking.fuses(has_boundary=query.boundary_vertices_excluded != 0):
+        return distances, "raw", "the query has a boundary (a partial query): eq. 9 alone"
+    if query_bof is None or not np.isfinite(query_bof).all():
+        return distances, "raw", "no bag-of-features for the query"
+    scored = positions[np.isfinite(distances[positions])]
+    if scored.size == 0:
+        return distances, "raw", None
+    histograms = candidates.bof[scored]
+    if not np.isfinite(histograms).all():
+        return distances, "raw", "some candidates were stored without a bag-of-features: run `sparseshape reindex`"
+    scores = np.full(distances.shape, np.inf)
+    scores[scored] = fuse(distances[scored], l1_distances(query_bof, histograms), ranking.fusion)
+    return scores, "fused", None

@@ -19,6 +19,7 @@ from sqlalchemy import Engine, Select, func, select
 from sqlalchemy.orm import Session
 
 from app.store.models import Dictionary, Shape, ShapeStatus
+from sparseshape.bof import N_WORDS
 
 
 @dataclass(frozen=True)
@@ -28,6 +29,7 @@ class IndexSnapshot:
     labels: np.ndarray  # (S,) object (str or None)
     names: np.ndarray  # (S,) object
     thumbnails: np.ndarray  # (S,) bool: a thumbnail blob exists
+    bof: np.ndarray  # (S, N_WORDS) float32: bag-of-features histograms (sparseshape.bof), NaN rows where none
 
     @property
     def size(self) -> int:
@@ -52,6 +54,7 @@ class IndexSnapshot:
             self.labels[mask],
             self.names[mask],
             self.thumbnails[mask],
+            self.bof[mask],
         )
 
     def position(self, shape_id: int) -> int | None:
@@ -66,6 +69,7 @@ def empty_snapshot(n_times: int = 10, n_atoms: int = 12) -> IndexSnapshot:
         np.zeros(0, dtype=object),
         np.zeros(0, dtype=object),
         np.zeros(0, dtype=bool),
+        np.zeros((0, N_WORDS), dtype=np.float32),
     )
 
 
@@ -119,7 +123,7 @@ class ShapeIndex:
         # rows touched since the watermark (>=, and a small overlap: equal timestamps from another writer)
         query = self._searchable(
             Shape.id, Shape.name, Shape.label, Shape.thumbnail_key, Dictionary.data, Dictionary.n_times,
-            Dictionary.n_atoms,
+            Dictionary.n_atoms, Dictionary.bof,
         ).order_by(Shape.id)
         if self._watermark is not None and snap.size:
             query = query.where(Shape.updated_at >= self._watermark - timedelta(seconds=1))
@@ -145,6 +149,7 @@ class ShapeIndex:
         labels = _objects([r.label for r in fresh])
         names = _objects([r.name for r in fresh])
         thumbnails = np.array([bool(r.thumbnail_key) for r in fresh], dtype=bool)
+        bofs = _bofs(fresh)
         added = ~np.isin(new_ids, snap.ids)
         if (keep | reread).all() and (snap.size == 0 or not added.any() or new_ids[added][0] > snap.ids[-1]):
             # the usual case: nothing gone and new shapes above every held id (they become ready in id order):
@@ -152,7 +157,7 @@ class ShapeIndex:
             at = np.searchsorted(snap.ids, new_ids[~added])
             columns = []
             for old, new in ((snap.ids, new_ids), (snap.dictionaries, new_dicts), (snap.labels, labels),
-                             (snap.names, names), (snap.thumbnails, thumbnails)):
+                             (snap.names, names), (snap.thumbnails, thumbnails), (snap.bof, bofs)):
                 if not old.size:  # the first load: no copy at all
                     columns.append(new)
                     continue
@@ -169,6 +174,7 @@ class ShapeIndex:
                 np.concatenate([snap.labels[keep], labels])[order],
                 np.concatenate([snap.names[keep], names])[order],
                 np.concatenate([snap.thumbnails[keep], thumbnails])[order],
+                np.concatenate([snap.bof[keep], bofs])[order],
             )
         self._count, self._watermark = count, newest
 
@@ -190,6 +196,15 @@ def _dictionaries(rows: Sequence[Any], shape: tuple[int, ...]) -> np.ndarray:
     if all(r.n_times == d and r.n_atoms == K and len(r.data) == 4 * d * K for r in rows):
         return np.frombuffer(b"".join(r.data for r in rows), dtype=np.float32).reshape(len(rows), d, K)
     return np.stack([np.frombuffer(r.data, dtype=np.float32).reshape(r.n_times, r.n_atoms) for r in rows])
+
+
+def _bofs(rows: Sequence[Any]) -> np.ndarray:
+    """(len(rows), N_WORDS) float32 histograms; a NaN row for a dictionary stored without one."""
+    out = np.full((len(rows), N_WORDS), np.nan, dtype=np.float32)
+    for i, r in enumerate(rows):
+        if r.bof is not None and len(r.bof) == 4 * N_WORDS:
+            out[i] = np.frombuffer(r.bof, dtype=np.float32)
+    return out
 
 
 def _objects(values: list[object]) -> np.ndarray:

@@ -114,6 +114,9 @@ class Dictionary(Base):
     n_times: Mapped[int] = mapped_column(Integer)
     n_atoms: Mapped[int] = mapped_column(Integer)
     training_error: Mapped[float | None] = mapped_column(Float)
+    # float32 (64,): the HKS bag-of-features of a shape without boundary (sparseshape.bof); NULL for a shape with
+    # a boundary and for shapes described before the column (`sparseshape reindex` fills it)
+    bof: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
     created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
 
 

@@ -113,9 +113,11 @@ class ShapeRepository:
         return None if row is None else dictionary_array(row)
 
     def put_dictionary(
-        self, shape_id: int, params_version: str, dictionary: np.ndarray, training_error: float | None
+        self, shape_id: int, params_version: str, dictionary: np.ndarray, training_error: float | None,
+        bof: np.ndarray | None = None,
     ) -> None:
-        """Replace the shape's dictionary for this params version (idempotent on re-run)."""
+        """Replace the shape's dictionary for this params version (idempotent on re-run); ``bof`` is the shape's
+        bag-of-features histogram (`sparseshape.bof`), None for a shape with a boundary."""
         array = np.ascontiguousarray(dictionary, dtype=np.float32)
         self.session.execute(
             delete(Dictionary).where(
@@ -130,6 +132,7 @@ class ShapeRepository:
                 n_times=int(array.shape[0]),
                 n_atoms=int(array.shape[1]),
                 training_error=training_error,
+                bof=None if bof is None else np.ascontiguousarray(bof, dtype=np.float32).tobytes(),
             )
         )
         self.session.flush()

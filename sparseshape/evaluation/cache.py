@@ -76,7 +76,12 @@ DESCRIPTOR_CODE = (
 BASELINE_CODE = (*_SPECTRUM_MODULES, "evaluation/baselines.py", "evaluation/tasks.py")
 DICTIONARY_CODE = (*DESCRIPTOR_CODE, "sparse.py", "_kernels.py")
 # Everything above: the core digest printed in a report's Software line.
-CODE_MODULES = tuple(dict.fromkeys((*CUT_CODE, *DESCRIPTOR_CODE, *BASELINE_CODE, *DICTIONARY_CODE, "similarity.py")))
+CODE_MODULES = tuple(
+    dict.fromkeys(
+        (*CUT_CODE, *DESCRIPTOR_CODE, *BASELINE_CODE, *DICTIONARY_CODE, "similarity.py", "ranking.py",
+         "evaluation/scoring.py")
+    )
+)
 
 
 def unclassified_fields() -> list[str]:

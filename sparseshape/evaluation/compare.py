@@ -12,7 +12,9 @@ B − A of a measure gets a 95 % interval from the paired data (`sparseshape.eva
 The rule (issue 13): **a default changes only when it is better on the pooled queries of both sets and not worse
 beyond the interval on either set.** Here "better" is read as better beyond the interval too — the pooled
 difference's interval lies above zero —, since a point estimate alone is what let an earlier default through;
-"not worse" is checked on each set's pooled partial queries and on its complete NN and FT.
+"not worse" is checked on each set's pooled partial queries and on its complete NN and FT, and "better" on the
+same three measures pooled over the sets: a change that only touches complete queries (issue 13's fusion) is
+judged on them, one that only touches partial queries on those.
 """
 
 from __future__ import annotations
@@ -277,15 +279,14 @@ def _verdict(rows: list[ComparisonRow], names: list[str], k: int) -> tuple[str, 
         return NO_CHANGE, f"B is worse beyond the interval on {where}"
     if len(names) < 2:
         return NO_CHANGE, "the rule needs the pooled queries of two sets; give a pair of runs from a second set"
-    pooled = [r for r in rows if r.set not in names]
-    primary = next((r for r in pooled if r.kind == "partial"), None) or next(
-        (r for r in pooled if r.measure == "nn"), None
-    )
-    if primary is None:
+    pooled = [r for r in rows if r.set not in names and (r.kind, r.strength, r.measure) in guarded]
+    if not pooled:
         return NO_CHANGE, "no paired queries to compare"
-    shown = f"{primary.kind} {primary.measure} {_difference(primary.difference, primary.measure)}"
-    if primary.difference.low > 0:
+    better = [r for r in pooled if r.difference.low > 0]
+    if better:
+        shown = "; ".join(f"{r.kind} {r.measure} {_difference(r.difference, r.measure)}" for r in better)
         return ADOPT, f"B is better beyond the interval on the pooled queries ({shown}) and worse beyond it nowhere"
+    shown = "; ".join(f"{r.kind} {r.measure} {_difference(r.difference, r.measure)}" for r in pooled)
     return NO_CHANGE, f"B is not better beyond the interval on the pooled queries ({shown})"
 
 

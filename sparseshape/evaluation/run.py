@@ -29,7 +29,7 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Executor, Future, ProcessPoolExecutor, wait
 from contextlib import contextmanager
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -37,22 +37,23 @@ import numba
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from sparseshape import bof
 from sparseshape.evaluation import baselines, measures, metrics
 from sparseshape.evaluation.cache import StageKeys, code_digest, dictionary_key
 from sparseshape.evaluation.incomplete import DEFAULT_TARGETS, N_HOLES
 from sparseshape.evaluation.intervals import RESAMPLES
 from sparseshape.evaluation.measures import KINDS, MODES, PARTIAL, query_id
 from sparseshape.evaluation.report import METHODS, EvaluationReport
+from sparseshape.evaluation.scoring import Scoring, score_task
 from sparseshape.evaluation.tasks import (
     PARTIAL_KINDS,
     QueryJob,
-    Scoring,
     database_task,
     dictionary_task,
     query_task,
-    score_task,
 )
 from sparseshape.pipeline import Params
+from sparseshape.ranking import Ranking, calibrate, calibration_stats, fuse
 
 SWEEP_SPARSITIES = (1, 2, 3, 4, 6, 8)
 SWEEP_ATOMS = (12, 24, 48)
@@ -114,6 +115,7 @@ class _Run:
 
     pool: Executor
     params: Params
+    ranking: Ranking
     keys: StageKeys
     cache: str | None
     notify: Progress
@@ -167,6 +169,7 @@ def run_evaluation(
     sweep_atoms: Sequence[int] = SWEEP_ATOMS,
     sweep_classes: int | None = None,
     sweep_max_iter: int | None = None,
+    ranking: Ranking | None = None,
     progress: Progress | None = None,
 ) -> EvaluationReport:
     """Evaluate retrieval on a labelled folder; see the module docstring for what is measured.
@@ -203,6 +206,10 @@ def run_evaluation(
         Run the sweep on a seeded subset of this many classes only.
     sweep_max_iter : int, optional
         K-SVD iterations in the sweep (default ``params.max_iter``), for every sweep setting.
+    ranking : Ranking, optional
+        How ours ranks (`sparseshape.ranking`; default: raw eq. 9). Calibration statistics come from the complete
+        shapes' distance matrix, each query's own source and each dictionary's own shape left out (a library
+        sample of every other shape, all of its descriptors).
     progress : callable, optional
         ``progress(stage, done, total)`` after each unit of work.
 
@@ -219,7 +226,8 @@ def run_evaluation(
     code = code_digest()
     keys = StageKeys.of(params)
     with _executor(workers) as pool:
-        run = _Run(pool, params, keys, None if cache_dir is None else str(cache_dir), progress or _quiet)
+        ranking = ranking or Ranking()
+        run = _Run(pool, params, ranking, keys, None if cache_dir is None else str(cache_dir), progress or _quiet)
         database = _describe_database(run, shapes)
         stack = np.stack([r["dictionary"] for _, r in database]).astype(np.float32)
         vocabulary = baselines.learn_vocabulary([r["hks"] for _, r in database], seed=seed)
@@ -227,10 +235,15 @@ def run_evaluation(
         db_dna = np.stack([r["dna"] for _, r in database])
         sweep_plan = _SweepPlan(sweep_sparsities, sweep_atoms, sweep_classes, sweep_max_iter)
         swept = _sweep_stacks(run, database, stack, sweep_plan, seed) if sweep else None
-        scoring = _scoring(params, stack, swept)
-        records = _partial_queries(run, database, plan, scoring, vocabulary, (db_bof, db_dna), swept)
+        scoring = _scoring(params, stack, swept, ranking.trim)
+        complete = None
+        if "complete" in plan.kinds or ranking.calibration != "none":
+            with run.timed("complete"):
+                complete = _score(run, stack, [r["descriptors"] for _, r in database], "complete shapes")
+        records = _partial_queries(run, database, plan, scoring, vocabulary, (db_bof, db_dna), swept, complete)
         if "complete" in plan.kinds:
-            records += _complete_queries(run, database, stack, db_bof, db_dna)
+            assert complete is not None
+            records += _complete_queries(run, database, complete, db_bof, db_dna, _shipped_bof(database, ranking))
     run.timings["total"] = time.perf_counter() - started
     run.timings["describe_mean_per_shape"] = float(np.mean([r["seconds"] for _, r in database]))
     return _assemble_report(folder, run, database, records, plan, workers, swept=swept, code=code)
@@ -278,7 +291,7 @@ def _describe_database(run: _Run, shapes: list[_Shape]) -> list[Described]:
     return database
 
 
-def _scoring(params: Params, stack: np.ndarray, swept: _Sweep | None) -> Scoring:
+def _scoring(params: Params, stack: np.ndarray, swept: _Sweep | None, trim: float) -> Scoring:
     """What every query is scored against: the run's dictionaries, and each sweep setting's."""
     stacks = {"ours": stack}
     sparsity = {"ours": params.sparsity}
@@ -286,7 +299,7 @@ def _scoring(params: Params, stack: np.ndarray, swept: _Sweep | None) -> Scoring
         for n_atoms, t in swept.settings:
             name = _sweep_name(n_atoms, t)
             stacks[name], sparsity[name] = swept.stacks[name], t
-    return Scoring(stacks=stacks, sparsity=sparsity, coding=params.coding)
+    return Scoring(stacks=stacks, sparsity=sparsity, coding=params.coding, trim=trim)
 
 
 def _partial_queries(
@@ -297,6 +310,7 @@ def _partial_queries(
     vocabulary: baselines.Vocabulary,
     db_features: tuple[np.ndarray, np.ndarray],
     swept: _Sweep | None,
+    complete: np.ndarray | None,
 ) -> list[dict[str, Any]]:
     """Cut, describe and score every partial query; one outcome record per query that worked."""
     if not plan.partial:
@@ -317,9 +331,16 @@ def _partial_queries(
                 stage = f"{kind} strength {level['strength']}"
                 run.failures.append({"file": shape.file, "stage": stage, "error": level["error"]})
                 continue
+            ours = level["distances"]["ours"]
+            bof = baselines.l1_distances(level["bof"], db_features[0])[0]
+            if run.ranking.calibrates(has_boundary=True):
+                assert complete is not None
+                ours = _calibrated(ours, complete, i, run.ranking)
+            if run.ranking.fuses(has_boundary=True):
+                ours = fuse(ours, bof, run.ranking.fusion, exclude=i)
             distances = {
-                "ours": level["distances"]["ours"],
-                "hks_bof": baselines.l1_distances(level["bof"], db_features[0])[0],
+                "ours": ours,
+                "hks_bof": bof,
                 "shape_dna": baselines.shape_dna_distances(level["dna"], db_features[1])[0],
             }
             records.append(_partial_record(shape, kind, level, plan, distances, labels, i))
@@ -377,17 +398,36 @@ def _partial_record(
     }
 
 
+def _shipped_bof(database: list[Described], ranking: Ranking) -> np.ndarray | None:
+    """HKS-BoF histograms of the database under the vocabulary the service ships (`sparseshape.bof`), which is
+    what the service fuses complete queries with (the HKS-BoF baseline learns its words from the library)."""
+    if not ranking.fuses(has_boundary=False):
+        return None
+    vocabulary = bof.load_vocabulary()
+    return np.stack([bof.bag_of_features(r["hks"], vocabulary) for _, r in database])
+
+
 def _complete_queries(
-    run: _Run, database: list[Described], stack: np.ndarray, db_bof: np.ndarray, db_dna: np.ndarray
+    run: _Run,
+    database: list[Described],
+    complete: np.ndarray,
+    db_bof: np.ndarray,
+    db_dna: np.ndarray,
+    shipped_bof: np.ndarray | None = None,
 ) -> list[dict[str, Any]]:
     """Every database shape against all the others (itself left out): one outcome record each."""
     labels = [s.label for s, _ in database]
-    with run.timed("complete"):
-        distances = {
-            "ours": _score(run, stack, [r["descriptors"] for _, r in database], "complete shapes"),
-            "hks_bof": baselines.l1_distances(db_bof, db_bof),
-            "shape_dna": baselines.shape_dna_distances(db_dna, db_dna),
-        }
+    ours = complete
+    if run.ranking.calibrates(has_boundary=False):
+        ours = np.stack([_calibrated(row, complete, i, run.ranking) for i, row in enumerate(complete)])
+    if shipped_bof is not None:
+        fused_with = baselines.l1_distances(shipped_bof, shipped_bof)
+        ours = np.stack([fuse(row, fused_with[i], run.ranking.fusion, exclude=i) for i, row in enumerate(ours)])
+    distances = {
+        "ours": ours,
+        "hks_bof": baselines.l1_distances(db_bof, db_bof),
+        "shape_dna": baselines.shape_dna_distances(db_dna, db_dna),
+    }
     outcomes = {}
     for method, matrix in distances.items():
         rankings = metrics.rank_labels(matrix, labels, np.eye(len(labels), dtype=bool))
@@ -409,6 +449,16 @@ def _complete_queries(
         record["top5"] = [labels[j] for j in order[:5]]
         records.append(record)
     return records
+
+
+def _calibrated(row: np.ndarray, complete: np.ndarray, source: int, ranking: Ranking) -> np.ndarray:
+    """A query's distances calibrated against every other library shape: the complete shapes' distances to each
+    dictionary, that dictionary's own shape and the query's source left out (`sparseshape.ranking`)."""
+    sample = complete.astype(np.float64, copy=True)
+    np.fill_diagonal(sample, np.nan)
+    sample[source, :] = np.nan
+    shift, scale = calibration_stats(sample, ranking.calibration, ranking.csls_k)
+    return calibrate(row, shift, scale)
 
 
 def _score(run: _Run, stack: np.ndarray, descriptor_sets: list[np.ndarray], stage: str) -> np.ndarray:
@@ -537,7 +587,7 @@ def _assemble_report(
             "dictionaries": run.keys.dictionaries,
             "cuts": run.keys.cuts,
         },
-        settings=_settings(plan, records, workers),
+        settings=_settings(plan, records, workers, run.ranking),
         missing_rates=measures.missing_summary(records, plan.partial, plan.strengths),
         pieces={kind: measures.pieces_summary(records, kind, plan.strengths) for kind in plan.partial},
         hit_rates={
@@ -564,7 +614,7 @@ def _assemble_report(
     )
 
 
-def _settings(plan: _Plan, records: list[dict[str, Any]], workers: int) -> dict[str, Any]:
+def _settings(plan: _Plan, records: list[dict[str, Any]], workers: int, ranking: Ranking) -> dict[str, Any]:
     sources = sorted({q["file"] for q in records if q["kind"] in PARTIAL})
     return {
         "sources": "every shape" if plan.per_class is None else f"{plan.per_class} shape(s) per class, seeded",
@@ -577,6 +627,7 @@ def _settings(plan: _Plan, records: list[dict[str, Any]], workers: int) -> dict[
         "n_holes": plan.n_holes,
         "cut_styles": {kind: PARTIAL_KINDS[kind] for kind in plan.partial},
         "seed": plan.seed,
+        "ranking": asdict(ranking),
         "workers": workers,
         "headline": "leave_one_out",
         "intervals": {

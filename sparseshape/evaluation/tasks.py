@@ -5,8 +5,8 @@ stores the rest. A query is cut, then handed to the core with every piece: its v
 ``sparseshape.mesh.clean_mesh(keep="pieces")`` to `sparseshape.pipeline.describe_query`, which decides by
 ``Params.min_piece_share`` which pieces are described (the largest only by default), so the evaluation measures
 whatever the core does with a query in pieces. The baselines, which assume one connected surface, get the largest
-piece. A query is scored at once against every stack of dictionaries with `sparseshape.similarity.score_many`,
-so only distance rows travel back.
+piece. A query is scored at once against every stack of dictionaries (`sparseshape.evaluation.scoring`), so only
+distance rows travel back.
 """
 
 from __future__ import annotations
@@ -22,20 +22,12 @@ from sparseshape.errors import ShapeError
 from sparseshape.evaluation import baselines
 from sparseshape.evaluation.cache import StageKeys, cache_file, cut_key, entry_key, load, save
 from sparseshape.evaluation.incomplete import IncompleteShape, incomplete_levels
+from sparseshape.evaluation.scoring import Scoring
 from sparseshape.mesh import Mesh, load_mesh
 from sparseshape.pipeline import Params, describe_query
 
 # The evaluation's partial query kinds and the `make_incomplete` style that makes each.
 PARTIAL_KINDS = {"cuts": "parts", "holes": "holes"}
-
-
-@dataclass(frozen=True, eq=False)
-class Scoring:
-    """Stacks of dictionaries every query is scored against, by name: the run's own ("ours") and the sweep's."""
-
-    stacks: dict[str, np.ndarray]  # name -> (n_shapes, n_times, n_atoms) float32
-    sparsity: dict[str, int]
-    coding: str
 
 
 @dataclass(frozen=True)
@@ -103,10 +95,7 @@ def query_task(
         if problem:
             results.append({"strength": strength, "error": problem})
             continue
-        distances = {
-            name: score_rows(stack, described["descriptors"], scoring.sparsity[name], scoring.coding)
-            for name, stack in scoring.stacks.items()
-        }
+        distances = scoring.partial_rows(described["descriptors"])
         results.append(
             {
                 "strength": strength,
@@ -120,22 +109,6 @@ def query_task(
             }
         )
     return results
-
-
-def score_task(stack: np.ndarray, descriptor_sets: list[np.ndarray], sparsity: int, coding: str) -> np.ndarray:
-    """Rows of eq. 9 distances: one per descriptor set, one column per dictionary of `stack`."""
-    return np.stack([score_rows(stack, d, sparsity, coding) for d in descriptor_sets])
-
-
-def score_rows(stack: np.ndarray, descriptors: np.ndarray, sparsity: int, coding: str) -> np.ndarray:
-    """Distance of one query to every dictionary of `stack`: one `score_many` pass (greedy), or one per dictionary."""
-    if coding == "exact":
-        from sparseshape.similarity import distance
-
-        return np.array([distance(D, descriptors, sparsity, exact=True) for D in stack], dtype=np.float64)
-    from sparseshape.similarity import score_many
-
-    return score_many(stack, descriptors, sparsity)
 
 
 def dictionary_task(descriptors: np.ndarray, params: Params, key: str, cache: str | None, sha256: str) -> np.ndarray:

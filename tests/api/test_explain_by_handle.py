@@ -130,7 +130,8 @@ def test_query_info_keys_are_those_of_each_endpoint(app_client):
     assert list(searched["query"]) == UPLOAD_QUERY_KEYS
     assert set(searched["query"]["timings"]) and searched["query"]["descriptors"] > 0
     assert list(searched) == [
-        "matches", "query", "database_size", "params_version", "timing_ms", "explain", "query_handle",
+        "matches", "query", "database_size", "params_version", "timing_ms", "explain", "query_handle", "ranking",
+        "ranking_reason",
     ]
 
     similar = client.get(f"/v1/shapes/{ids[0]}/similar", params={"top_k": 5})

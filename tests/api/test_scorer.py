@@ -140,11 +140,11 @@ def test_search_scores_in_the_api_process_and_healthz_answers(make_settings, bac
     calls: list[tuple[int, tuple[int, ...]]] = []
     real_score = Scorer.score
 
-    def watched_score(self, dictionaries, descriptors, sparsity):
+    def watched_score(self, dictionaries, descriptors, sparsity, *args, **kwargs):  # top_k, calibration
         calls.append((os.getpid(), descriptors.shape))
         entered.set()
         release.wait(30)
-        return real_score(self, dictionaries, descriptors, sparsity)
+        return real_score(self, dictionaries, descriptors, sparsity, *args, **kwargs)
 
     monkeypatch.setattr(Scorer, "score", watched_score)
     monkeypatch.setattr(Scorer, "warm_up_in_background", lambda self: None)  # only the search's call is watched

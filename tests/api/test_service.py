@@ -56,7 +56,8 @@ def test_upload_process_search_ranks_same_class_first(service, database):
         assert response.status_code == 200, response.text
         body = response.json()
         distances = [m["distance"] for m in body["matches"]]
-        assert distances == sorted(distances)
+        # closed queries under the robust preset are fused with the bag-of-features (tests/api/test_fused_search.py)
+        assert body["ranking"] == "fused" or distances == sorted(distances)
         assert [m["rank"] for m in body["matches"]] == list(range(1, len(distances) + 1))
         assert body["matches"][0]["label"] == kind, body["matches"]
         assert body["database_size"] >= 6 and body["params_version"]
@@ -72,9 +73,13 @@ def test_search_label_filter_similar_and_explain(service, database):
     sphere = database[("sphere", 0)]
     similar = service.client.get(f"/v1/shapes/{sphere}/similar", params={"top_k": 3}).json()
     assert sphere not in [m["shape_id"] for m in similar["matches"]]
-    assert similar["matches"][0]["label"] == "sphere"
     library = service.search(mesh_bytes("sphere", 0), top_k=1).json()["database_size"]
     everything = service.client.get(f"/v1/shapes/{sphere}/similar", params={"top_k": 100}).json()
+    # eq. 9 finds the other sphere. The fused order (robust, a closed shape) need not: a sphere's HKS is the same at
+    # every vertex, so its histogram is one spike that the mesh's resolution moves (L1 1.33 of at most 2 between
+    # these two spheres), and fused, a torus comes first here.
+    assert similar["ranking"] == everything["ranking"] == "fused"
+    assert min(everything["matches"], key=lambda m: m["distance"])["label"] == "sphere"
     assert everything["database_size"] == len(everything["matches"]) == library - 1  # all but the shape itself
     assert sphere not in [m["shape_id"] for m in everything["matches"]]
     spheres = service.client.get(f"/v1/shapes/{sphere}/similar", params={"top_k": 100, "label": "sphere"}).json()

@@ -80,8 +80,11 @@ def test_the_old_ksvd_variant_keeps_the_version_it_had_before_the_fields_existed
     """Stored dictionaries are keyed by version: robust's parameters with the keep-better coding and
     near-duplicate replacement of issue 8 still hash to the version robust had before issue 13, and the preset's
     change of coding gave it a new one (its stored shapes are re-described by `sparseshape reindex`)."""
-    old_robust = replace(PRESETS["robust"], ksvd_coding="keep-better", ksvd_replacement="unused+duplicates")
+    old_robust = replace(
+        PRESETS["robust"], ksvd_coding="keep-better", ksvd_replacement="unused+duplicates", time_window=0.1
+    )
     assert old_robust.version == "r1-5e5677548244"
+    assert replace(PRESETS["robust"], time_window=0.1).version == "r1-a43341858290"  # robust before its window
     assert PRESETS["robust"].version != old_robust.version
     variants = {replace(Params(), ksvd_coding=c, ksvd_replacement=r).version
                 for c in KSVD_CODINGS for r in KSVD_REPLACEMENTS}
@@ -182,5 +185,6 @@ def test_robust_preset_differs_from_paper_only_where_documented():
     robust, paper = PRESETS["robust"], PRESETS["paper"]
     assert robust.version != paper.version
     assert (robust.ksvd_coding, robust.ksvd_replacement) == ("greedy", "unused")
-    assert replace(robust, preset="paper", cap_holes=False, max_iter=paper.max_iter,
+    assert robust.time_window == 0.2 and paper.time_window == 0.1
+    assert replace(robust, preset="paper", cap_holes=False, max_iter=paper.max_iter, time_window=paper.time_window,
                    ksvd_coding=paper.ksvd_coding, ksvd_replacement=paper.ksvd_replacement) == paper

@@ -77,7 +77,7 @@ def test_search_json_parses_and_ranks_the_same_class_first(e2e_service, tmp_path
     assert [m["rank"] for m in body["matches"]] == [1, 2, 3]
     assert body["matches"][0]["name"] == "torus"
     distances = [m["distance"] for m in body["matches"]]
-    assert distances == sorted(distances)
+    assert body["ranking"] == "fused" or distances == sorted(distances)  # fused: ordered by the fusion
 
     table = invoke("search", str(query), "--top-k", "2", "--api", e2e_service.base_url)
     assert table.exit_code == 0 and "torus" in table.stdout and "rank" in table.stdout

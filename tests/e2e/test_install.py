@@ -134,6 +134,7 @@ def test_the_wheel_holds_the_vendored_files_and_their_licence(wheel: Path):
     for name in ("three.module.js", "three.core.js", "OrbitControls.js", "LICENSE"):
         assert f"app/web/static/vendor/{name}" in names, name
     assert "MIT License" in (VENDOR / "LICENSE").read_text()
+    assert "sparseshape/data/hks_vocabulary.npz" in names  # the bag-of-features vocabulary (sparseshape.bof)
 
 
 def test_an_editable_install_is_the_package_from_the_clones_parent_folder(tmp_path: Path):

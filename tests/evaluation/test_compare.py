@@ -114,3 +114,15 @@ def test_bad_arguments_raise():
         compare_runs([(a, a)], method="nope")
     with pytest.raises(ValueError, match="mode must be"):
         compare_runs([(a, a)], mode="nope")
+
+
+def test_a_gain_on_complete_queries_alone_is_adopted_and_named():
+    # B changes only how complete queries rank (issue 13's fusion): its partial outcomes are A's, byte for byte
+    pairs = []
+    for name, seed in (("set1", 1), ("set2", 2)):
+        a = synthetic_run(name, 0.6, seed=seed, ft=0.5)
+        b = synthetic_run(name, 0.6, seed=seed, ft=0.8)
+        pairs.append((a, b))
+    comparison = compare_runs(pairs)
+    assert comparison.verdict == "adopt", comparison.reason
+    assert "complete ft" in comparison.reason and "partial" not in comparison.reason

@@ -15,6 +15,7 @@ from sparseshape.evaluation import tasks
 from sparseshape.evaluation.cache import StageKeys
 from sparseshape.evaluation.incomplete import make_incomplete
 from sparseshape.evaluation.report import FORMAT
+from sparseshape.evaluation.scoring import Scoring
 from sparseshape.mesh import vertex_components
 from tests.core.shapes import make_creature_dataset
 from tests.evaluation.test_incomplete import thin_tube
@@ -146,7 +147,7 @@ def test_holes_queries_reach_the_core_with_every_piece(tmp_path, monkeypatch):
 
     monkeypatch.setattr(tasks, "describe_query", recording)
     job = tasks.QueryJob(str(path), "sha", "holes", (3,), (0.1, 0.2, 0.3), 4, 0)
-    scoring = tasks.Scoring({"ours": np.eye(10, 12, dtype=np.float32)[None]}, {"ours": 2}, "greedy")
+    scoring = Scoring({"ours": np.eye(10, 12, dtype=np.float32)[None]}, {"ours": 2}, "greedy")
     vocabulary = engine.baselines.learn_vocabulary([np.random.default_rng(0).random((100, 6))], n_words=8)
     for params, described in ((FAST, 1), (replace(FAST, min_piece_share=0.01), None)):
         seen.clear()

@@ -140,6 +140,28 @@ def test_reindex_redescribes_other_params_versions_and_resumes(make_settings, ba
 
 
 @pytest.mark.parametrize("backend", ["sqlite"])
+def test_reindex_also_redescribes_complete_shapes_stored_without_a_bag_of_features(make_settings, backend):
+    import numpy as np
+
+    settings = make_settings(backend)  # robust: complete queries are fused
+    target = settings.params().version
+    engine = make_engine(settings)
+    writer = session_factory(engine, write=True)
+    blobs = BlobStore(settings.data_dir)
+    with transaction(writer) as session:
+        for variant, boundary, bof in ((57, 0, None), (58, 0, np.full(64, 1 / 64)), (59, 12, None)):
+            shape, job = _shape(
+                session, blobs, mesh_bytes("torus", variant), status="ready", params_version=target,
+                boundary_vertices_excluded=boundary,
+            )
+            session.execute(update(Job).where(Job.id == job.id).values(status="done"))
+            ShapeRepository(session).put_dictionary(shape.id, target, np.zeros((10, 12)), 0.0, bof=bof)
+    # only the complete shape without one: the other complete shape has it, the partial one is never fused
+    assert "1 shape(s) to re-describe, 1 job(s) queued now" in _cli(settings, "reindex", "--no-wait").stdout
+    engine.dispose()
+
+
+@pytest.mark.parametrize("backend", ["sqlite"])
 def test_request_ids_json_logs_and_metrics(make_settings, backend, caplog):
     settings = make_settings(backend)
     app = create_app(settings)  # configures logging (WARNING in tests): capture INFO after it

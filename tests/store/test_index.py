@@ -134,3 +134,19 @@ def test_a_ready_shape_without_its_dictionary_neither_shows_nor_reloads(store, m
     assert index.refresh().ids.tolist() == [a]
     assert index.refresh().ids.tolist() == [a]
     assert reloads == [False, False]  # no full reload for the row a load cannot read
+
+
+def test_bag_of_features_rows_follow_their_shapes_and_are_nan_where_none(store):
+    writer, index = store
+    with transaction(writer) as session:
+        a = _ready_shape(session, 1, "cat")
+        b = _ready_shape(session, 2, "dog")
+        histogram = np.linspace(0, 1, 64, dtype=np.float32)
+        ShapeRepository(session).put_dictionary(b, "v1", np.full((10, 12), 2, dtype=np.float32), 0.0, bof=histogram)
+    snap = index.refresh()
+    assert snap.bof.shape == (2, 64) and snap.bof.dtype == np.float32
+    assert np.isnan(snap.bof[0]).all() and np.array_equal(snap.bof[1], histogram)
+    dogs = snap.select(label="dog")
+    assert dogs.ids.tolist() == [b] and np.array_equal(dogs.bof[0], histogram)
+    index.remove(a)
+    assert np.array_equal(index.snapshot().bof, histogram[None, :])

@@ -1,0 +1,56 @@
+"""How the evaluation scores a query against stacks of dictionaries: eq. 9, or its trimmed mean.
+
+Apart from `sparseshape.evaluation.tasks` on purpose: the cache keys descriptors by the source of the modules that
+compute them (`sparseshape.evaluation.cache`), and a change to how queries are scored must re-score, never
+re-describe.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sparseshape.ranking import trimmed_mean
+from sparseshape.similarity import distance, reconstruction_errors, score_many
+
+
+@dataclass(frozen=True, eq=False)
+class Scoring:
+    """Stacks of dictionaries every query is scored against, by name: the run's own ("ours") and the sweep's.
+
+    ``trim < 1`` (`sparseshape.ranking.Ranking.trim`) scores partial queries by the trimmed mean of their
+    descriptors' errors; complete shapes are always scored by the plain mean.
+    """
+
+    stacks: dict[str, np.ndarray]  # name -> (n_shapes, n_times, n_atoms) float32
+    sparsity: dict[str, int]
+    coding: str
+    trim: float = 1.0
+
+    def partial_rows(self, descriptors: np.ndarray) -> dict[str, np.ndarray]:
+        """One partial query's distance row to every stack."""
+        return {
+            name: score_rows(stack, descriptors, self.sparsity[name], self.coding, self.trim)
+            for name, stack in self.stacks.items()
+        }
+
+
+def score_task(stack: np.ndarray, descriptor_sets: list[np.ndarray], sparsity: int, coding: str) -> np.ndarray:
+    """Rows of eq. 9 distances: one per descriptor set, one column per dictionary of `stack`."""
+    return np.stack([score_rows(stack, d, sparsity, coding) for d in descriptor_sets])
+
+
+def score_rows(
+    stack: np.ndarray, descriptors: np.ndarray, sparsity: int, coding: str, trim: float = 1.0
+) -> np.ndarray:
+    """Distance of one query to every dictionary of `stack`: one `score_many` pass (greedy, plain mean), or one
+    pass per dictionary (exact coding, or a trimmed mean)."""
+    if trim < 1:
+        exact = coding == "exact"
+        return np.array(
+            [trimmed_mean(reconstruction_errors(D, descriptors, sparsity, exact=exact), trim) for D in stack]
+        )
+    if coding == "exact":
+        return np.array([distance(D, descriptors, sparsity, exact=True) for D in stack], dtype=np.float64)
+    return score_many(stack, descriptors, sparsity)

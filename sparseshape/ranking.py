@@ -1,0 +1,154 @@
+"""From eq. 9 distances to a ranking: per-dictionary calibration against hubs, and a trimmed mean for partial queries.
+
+Neither is in the paper, which ranks by the raw mean reconstruction error. Both are measured by ``sparseshape
+evaluate`` (`sparseshape.evaluation`, docs/evaluation.md, issue 13), and both are off in `Ranking()`.
+
+Calibration. Some dictionaries reconstruct almost any descriptor well (a *hub*: on watertight07 one hand was the
+nearest neighbour of 29 shapes). Scoring every dictionary once against a calibration sample of descriptor sets gives
+its distance distribution to shapes it does not describe, and ranking by the distance relative to that
+distribution takes the hub's advantage away:
+
+- ``znorm``: ``(d - mean_j) / std_j`` (Z-norm, from speaker verification);
+- ``csls``: ``d - r_j`` with ``r_j`` the mean of dictionary j's ``csls_k`` smallest sample distances (the
+  cross-domain similarity local scaling of Conneau et al. 2018, written for distances; the query's own term is
+  the same for every candidate and drops out of its ranking).
+
+Trimming. A partial query's descriptors near its cut or holes are the least like any complete shape's, whatever
+the band excluded around the boundary. ``trim < 1`` averages only that share of a query's descriptors, the ones
+the candidate's dictionary reconstructs best: a partial match, "the query is a part of this shape".
+
+Each applies to queries with a boundary (partial) or without (complete) as `Ranking.scope` / by definition says;
+which descriptors or distances a caller passes decides nothing else.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+CALIBRATIONS = ("none", "znorm", "csls")
+SCOPES = ("complete", "all")
+
+
+@dataclass(frozen=True)
+class Ranking:
+    """How distances become a ranking. The defaults are the paper's: raw eq. 9, the plain mean.
+
+    Attributes
+    ----------
+    calibration : {"none", "znorm", "csls"}
+        Per-dictionary calibration (module docstring).
+    scope : {"complete", "all"}
+        Which queries are calibrated or fused: only those without a boundary (complete shapes), or every query.
+    fusion : float in [0, 1]
+        Weight of a global descriptor's distances (HKS bag-of-features) in a fusion with ours, each row
+        standardised over the candidates first (`fuse`); 0: ours alone.
+    trim : float in (0, 1]
+        Share of a query's descriptors averaged for a query with a boundary: those reconstructed best.
+    csls_k : int
+        Neighbours in the ``csls`` mean.
+    """
+
+    calibration: str = "none"
+    scope: str = "complete"
+    trim: float = 1.0
+    csls_k: int = 10
+    fusion: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.calibration not in CALIBRATIONS:
+            raise ValueError(f"calibration must be one of {CALIBRATIONS}; got {self.calibration!r}")
+        if self.scope not in SCOPES:
+            raise ValueError(f"scope must be one of {SCOPES}; got {self.scope!r}")
+        if not 0 < self.trim <= 1:
+            raise ValueError(f"trim must be in (0, 1]; got {self.trim}")
+        if not 0 <= self.fusion <= 1:
+            raise ValueError(f"fusion must be in [0, 1]; got {self.fusion}")
+        if self.csls_k < 1:
+            raise ValueError(f"csls_k must be >= 1; got {self.csls_k}")
+
+    def calibrates(self, has_boundary: bool) -> bool:
+        """Whether a query with (or without) a boundary is ranked by calibrated distances."""
+        return self.calibration != "none" and (self.scope == "all" or not has_boundary)
+
+    def fuses(self, has_boundary: bool) -> bool:
+        """Whether a query with (or without) a boundary is ranked by a fusion with the global descriptor."""
+        return self.fusion > 0 and (self.scope == "all" or not has_boundary)
+
+    def trims(self, has_boundary: bool) -> bool:
+        return has_boundary and self.trim < 1
+
+
+def trimmed_mean(errors: np.ndarray, trim: float) -> float:
+    """Mean of the ``ceil(trim * n)`` smallest of ``errors`` (at least one); ``trim = 1`` is the plain mean."""
+    errors = np.asarray(errors, dtype=np.float64)
+    keep = max(1, math.ceil(trim * errors.size))
+    if keep >= errors.size:
+        return float(errors.mean())
+    return float(np.partition(errors, keep - 1)[:keep].mean())
+
+
+def calibration_stats(
+    sample_distances: np.ndarray, calibration: str, csls_k: int = 10
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each dictionary's ``(shift, scale)`` from its distances to a calibration sample.
+
+    Parameters
+    ----------
+    sample_distances : ndarray of shape (n_samples, n_dictionaries)
+        Eq. 9 distance of each sample descriptor set to each dictionary; NaN where a pair must not count (a
+        dictionary's own shape in the sample, a left-out query source). Each column needs two finite values.
+    calibration : {"znorm", "csls"}
+    csls_k : int
+
+    Returns
+    -------
+    shift, scale : ndarrays of shape (n_dictionaries,)
+        Rank by ``(d - shift) / scale`` (`calibrate`).
+    """
+    C = np.asarray(sample_distances, dtype=np.float64)
+    counts = np.sum(np.isfinite(C), axis=0)
+    if C.ndim != 2 or np.any(counts < 2):
+        raise ValueError("every dictionary needs at least two finite calibration distances")
+    if calibration == "znorm":
+        shift = np.nanmean(C, axis=0)
+        scale = np.nanstd(C, axis=0)
+        # a degenerate sample (all distances equal) leaves the distance uncalibrated rather than infinite
+        floor = 1e-12 * np.maximum(np.abs(shift), 1e-300)
+        return shift, np.where(scale > floor, scale, 1.0)
+    if calibration == "csls":
+        ordered = np.sort(np.where(np.isfinite(C), C, np.inf), axis=0)  # NaN last, as +inf
+        k = np.minimum(csls_k, counts)
+        nearest = np.where(np.arange(C.shape[0])[:, None] < k[None, :], ordered, 0.0)
+        return nearest.sum(axis=0) / k, np.ones(C.shape[1])
+    raise ValueError(f"calibration must be 'znorm' or 'csls' here; got {calibration!r}")
+
+
+def calibrate(distances: np.ndarray, shift: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """``(distances - shift) / scale``, per dictionary (the last axis)."""
+    return (np.asarray(distances, dtype=np.float64) - shift) / scale
+
+
+def standardised(distances: np.ndarray, exclude: int | None = None) -> np.ndarray:
+    """A query's distances minus their mean, over their standard deviation, across the candidates (``exclude``,
+    a position, left out of both and kept as it is)."""
+    values = np.asarray(distances, dtype=np.float64)
+    mask = np.isfinite(values)
+    if exclude is not None:
+        mask[exclude] = False
+    spread = values[mask].std() if mask.sum() > 1 else 0.0
+    return (values - values[mask].mean()) / (spread if spread > 0 else 1.0) if mask.any() else values.copy()
+
+
+def fuse(ours: np.ndarray, other: np.ndarray, weight: float, exclude: int | None = None) -> np.ndarray:
+    """``(1 - weight) * standardised(ours) + weight * standardised(other)``: a late fusion of two distances whose
+    scales have nothing in common."""
+    return (1 - weight) * standardised(ours, exclude) + weight * standardised(other, exclude)
+
+
+# The ranking of each preset of `sparseshape.pipeline.PRESETS` (keyed by `Params.preset`). "robust" fuses complete
+# queries with the HKS bag-of-features (`sparseshape.bof`): issue 13 item 7, docs/method.md "Complete queries: fused
+# with a global descriptor".
+PRESET_RANKINGS: dict[str, Ranking] = {"paper": Ranking(), "robust": Ranking(fusion=0.5)}

@@ -1,0 +1,72 @@
+"""`sparseshape.ranking`: calibrated distances demote hubs, trimmed means keep a query's best-explained part."""
+
+import numpy as np
+import pytest
+
+from sparseshape.ranking import Ranking, calibrate, calibration_stats, fuse, trimmed_mean
+
+
+def test_trimmed_mean_keeps_the_smallest_share():
+    errors = np.array([4.0, 1.0, 3.0, 2.0])
+    assert trimmed_mean(errors, 1.0) == pytest.approx(2.5)
+    assert trimmed_mean(errors, 0.5) == pytest.approx(1.5)
+    assert trimmed_mean(errors, 0.6) == pytest.approx(2.0)  # ceil(2.4) = 3 kept
+    assert trimmed_mean(errors, 0.01) == pytest.approx(1.0)  # never fewer than one
+
+
+def test_znorm_and_csls_statistics_skip_nan_pairs():
+    C = np.array([[np.nan, 2.0], [1.0, np.nan], [3.0, 4.0], [5.0, 6.0]])
+    shift, scale = calibration_stats(C, "znorm")
+    np.testing.assert_allclose(shift, [3.0, 4.0])
+    np.testing.assert_allclose(scale, [np.std([1, 3, 5]), np.std([2, 4, 6])])
+    shift, scale = calibration_stats(C, "csls", csls_k=2)
+    np.testing.assert_allclose(shift, [2.0, 3.0])
+    np.testing.assert_allclose(scale, [1.0, 1.0])
+    shift, scale = calibration_stats(C, "csls", csls_k=10)  # k capped at the finite count
+    np.testing.assert_allclose(shift, [3.0, 4.0])
+
+
+def test_a_constant_column_is_left_uncalibrated_in_scale():
+    shift, scale = calibration_stats(np.array([[1.0, 2.0], [1.0, 3.0]]), "znorm")
+    assert scale[0] == 1.0 and np.isfinite(calibrate(np.array([1.0, 2.0]), shift, scale)).all()
+
+
+def test_calibration_refuses_too_small_samples():
+    with pytest.raises(ValueError, match="two finite"):
+        calibration_stats(np.array([[1.0, np.nan], [2.0, np.nan]]), "znorm")
+
+
+@pytest.mark.parametrize("method", ["znorm", "csls"])
+def test_calibration_demotes_a_hub(method):
+    # Dictionary 0 reconstructs everything fairly well (a hub); dictionary 1 only its own kind of shape.
+    rng = np.random.default_rng(0)
+    sample = np.column_stack([rng.normal(0.30, 0.01, 50), rng.normal(0.60, 0.05, 50)])
+    query = np.array([0.29, 0.40])  # raw: the hub wins; relative to each one's usual distances, dictionary 1 does
+    assert np.argmin(query) == 0
+    shift, scale = calibration_stats(sample, method, csls_k=5)
+    assert np.argmin(calibrate(query, shift, scale)) == 1
+
+
+def test_ranking_scope_and_validation():
+    assert not Ranking().calibrates(has_boundary=False) and not Ranking().trims(has_boundary=True)
+    complete_only = Ranking(calibration="znorm")
+    assert complete_only.calibrates(has_boundary=False) and not complete_only.calibrates(has_boundary=True)
+    assert Ranking(calibration="csls", scope="all").calibrates(has_boundary=True)
+    assert Ranking(trim=0.8).trims(has_boundary=True) and not Ranking(trim=0.8).trims(has_boundary=False)
+    for bad in ({"calibration": "z"}, {"scope": "partial"}, {"trim": 0.0}, {"trim": 1.5}, {"csls_k": 0}):
+        with pytest.raises(ValueError):
+            Ranking(**bad)
+
+
+def test_fusion_standardises_each_distance_before_weighting():
+    ours = np.array([0.010, 0.020, 0.030, 5.0])  # position 3: the query itself, left out
+    other = np.array([30.0, 10.0, 20.0, 0.0])
+    fused = fuse(ours, other, 0.5, exclude=3)
+    z_ours = (ours[:3] - ours[:3].mean()) / ours[:3].std()
+    z_other = (other[:3] - other[:3].mean()) / other[:3].std()
+    np.testing.assert_allclose(fused[:3], 0.5 * z_ours + 0.5 * z_other)
+    np.testing.assert_allclose(fuse(ours, other, 0.0, exclude=3)[:3], z_ours)
+    assert np.argmin(fuse(ours, other, 1.0, exclude=3)[:3]) == 1
+    assert Ranking(fusion=0.5).fuses(has_boundary=False) and not Ranking(fusion=0.5).fuses(has_boundary=True)
+    with pytest.raises(ValueError):
+        Ranking(fusion=1.5)
