@@ -10,17 +10,36 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.cluster.vq import kmeans2
 
-from sparseshape.descriptors import hks, unit_rows
+# The HKS bag-of-features is the service's too (it fuses complete queries with it): one definition, in the core.
+# §5.2: "t = alpha^(i-1) t0 with t0 = 0.006, alpha = 2 and i = 1, ..., 6", 100 eigenpairs without lambda_0.
+from sparseshape.bof import (
+    HKS_TIMES,
+    N_EIGENPAIRS,
+    N_WORDS,
+    Vocabulary,
+    bag_of_features,
+    hks_signature,
+    learn_vocabulary,
+)
 from sparseshape.mesh import Mesh
 from sparseshape.spectrum import eigenpairs, laplacian
 
-# §5.2: "t = alpha^(i-1) t0 with t0 = 0.006, alpha = 2 and i = 1, ..., 6", 100 eigenpairs without lambda_0.
-HKS_TIMES = 0.006 * 2.0 ** np.arange(6)
-N_EIGENPAIRS = 100
-N_WORDS = 64
 N_SHAPE_DNA = 30
+
+__all__ = [
+    "HKS_TIMES",
+    "N_EIGENPAIRS",
+    "N_SHAPE_DNA",
+    "N_WORDS",
+    "SpectralFeatures",
+    "Vocabulary",
+    "bag_of_features",
+    "l1_distances",
+    "learn_vocabulary",
+    "shape_dna_distances",
+    "spectral_features",
+]
 
 
 @dataclass(frozen=True, eq=False)
@@ -50,11 +69,9 @@ def spectral_features(mesh: Mesh, laplacian_kind: str = "robust") -> SpectralFea
     L, M = laplacian(mesh.vertices, mesh.faces, laplacian_kind)
     values, vectors = eigenpairs(L, M, k=N_EIGENPAIRS + 1)
     area = float(M.diagonal().sum())
-    # unit-area scaling of the solved spectrum (no second solve)
-    values = values[1:] * area
-    vectors = vectors[:, 1:] * np.sqrt(area)
-    signature = unit_rows(hks(values, vectors, HKS_TIMES))
-    return SpectralFeatures(hks=signature.astype(np.float32), shape_dna=values[:N_SHAPE_DNA].copy())
+    signature = hks_signature(values, vectors, area)
+    shape_dna = values[1 : N_SHAPE_DNA + 1] * area  # unit-area eigenvalues, the constant one dropped
+    return SpectralFeatures(hks=signature.astype(np.float32), shape_dna=shape_dna)
 
 
 def shape_dna_distances(queries: np.ndarray, database: np.ndarray) -> np.ndarray:
@@ -80,73 +97,6 @@ def shape_dna_distances(queries: np.ndarray, database: np.ndarray) -> np.ndarray
     weyl = 4.0 * np.pi * np.arange(1, queries.shape[1] + 1)
     a, b = queries / weyl, database / weyl
     return np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2)
-
-
-@dataclass(frozen=True, eq=False)
-class Vocabulary:
-    """A bag-of-features vocabulary: k-means centres of HKS descriptors and the soft-assignment width.
-
-    Attributes
-    ----------
-    words : ndarray of shape (n_words, n_times)
-    sigma : float
-        Width of the Gaussian soft assignment: the median distance from a word to its nearest other word.
-    """
-
-    words: np.ndarray
-    sigma: float
-
-
-def learn_vocabulary(
-    descriptors: list[np.ndarray], n_words: int = N_WORDS, per_shape: int = 1000, seed: int = 0
-) -> Vocabulary:
-    """k-means vocabulary on the database's HKS descriptors (paper §5.2: 64 words).
-
-    Up to `per_shape` descriptors are drawn (seeded) from each database shape, so that every shape weighs the
-    same and the clustering stays fast on large databases; k-means is ``scipy.cluster.vq.kmeans2`` with
-    k-means++ initialisation and a seeded generator.
-
-    Parameters
-    ----------
-    descriptors : list of ndarray of shape (n_i, n_times)
-        One array per database shape.
-    """
-    if not descriptors:
-        raise ValueError("need at least one shape to learn a vocabulary")
-    rng = np.random.default_rng(seed)
-    sample = []
-    for d in descriptors:
-        d = np.asarray(d, dtype=np.float64)
-        pick = rng.choice(len(d), size=min(per_shape, len(d)), replace=False)
-        sample.append(d[np.sort(pick)])
-    data = np.vstack(sample)
-    if len(data) < n_words:
-        raise ValueError(f"{len(data)} descriptors cannot make {n_words} words")
-    words, _ = kmeans2(data, n_words, iter=50, minit="++", seed=rng)
-    gaps = np.linalg.norm(words[:, None, :] - words[None, :, :], axis=2)
-    np.fill_diagonal(gaps, np.inf)
-    sigma = float(np.median(gaps.min(axis=1)))
-    return Vocabulary(words=words, sigma=max(sigma, 1e-12))
-
-
-def bag_of_features(descriptors: np.ndarray, vocabulary: Vocabulary) -> np.ndarray:
-    """L1-normalised soft-assignment histogram of a shape's descriptors (Ovsjanikov et al. 2011).
-
-    As in "Shape Google": each descriptor votes for every word with weight ``exp(-|p - w|^2 / (2 sigma^2))``,
-    its votes scaled to sum to 1; the histogram is the sum of votes divided by the number of descriptors.
-
-    Returns
-    -------
-    ndarray of shape (n_words,)
-    """
-    d = np.asarray(descriptors, dtype=np.float64)
-    squared = ((d[:, None, :] - vocabulary.words[None, :, :]) ** 2).sum(axis=2)
-    logits = -squared / (2.0 * vocabulary.sigma**2)
-    logits -= logits.max(axis=1, keepdims=True)
-    votes = np.exp(logits)
-    votes /= votes.sum(axis=1, keepdims=True)
-    histogram = votes.sum(axis=0)
-    return histogram / histogram.sum()
 
 
 def l1_distances(queries: np.ndarray, database: np.ndarray) -> np.ndarray:

@@ -73,7 +73,7 @@ DESCRIPTOR_CODE = (
     "pipeline.py",
     "evaluation/tasks.py",
 )
-BASELINE_CODE = (*_SPECTRUM_MODULES, "evaluation/baselines.py", "evaluation/tasks.py")
+BASELINE_CODE = (*_SPECTRUM_MODULES, "bof.py", "evaluation/baselines.py", "evaluation/tasks.py")
 DICTIONARY_CODE = (*DESCRIPTOR_CODE, "sparse.py", "_kernels.py")
 # Everything above: the core digest printed in a report's Software line.
 CODE_MODULES = tuple(
