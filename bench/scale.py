@@ -31,6 +31,7 @@ import json
 import os
 import resource
 import statistics
+import sys
 import time
 import tracemalloc
 
@@ -119,15 +120,17 @@ def timing_rows(dictionaries: np.ndarray, params: CascadeParams, repeats: int, e
     coarse_to_fine(dictionaries[:50_000], queries[0].descriptors, 10, params=params)  # warm every kernel
     cascade_s, exhaustive_s, stages = [], [], {"sample": [], "coarse": [], "fine": []}
     candidates = []
-    for _ in range(repeats):
+    for round_ in range(repeats):
         for query in queries:
             seconds, result = timed(coarse_to_fine, dictionaries, query.descriptors, 10, params=params)
             cascade_s.append(seconds)
             candidates.append(int(result.positions.size))
             seconds, _ = timed(score_many, sliced, query.descriptors)
             exhaustive_s.append(seconds * factor)
+            print(f"# {S} shapes, {query.name}: cascade {cascade_s[-1]:.3f} s, exhaustive {exhaustive_s[-1]:.2f} s"
+                  f"{' (scaled)' if factor > 1 else ''}", file=sys.stderr, flush=True)
         # the stages separately, once per round (the cascade's own call does not expose them)
-        query = queries[_ % len(queries)]
+        query = queries[round_ % len(queries)]
         sample_s, sample = timed(sample_query, query.descriptors, params.sample)
         coarse_s, coarse = timed(coarse_scores, dictionaries, sample)
         chosen = np.argpartition(coarse, candidates[-1] - 1)[: candidates[-1]]

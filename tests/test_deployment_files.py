@@ -19,8 +19,11 @@ def make_dry_run(tmp_path: Path, *args: str) -> list[str]:
     """The commands ``make -n -B ARGS`` would run on a venv that does not exist yet (every step shown)."""
     if shutil.which("make") is None:
         pytest.skip("make is not installed")
+    # run from `make test` too: a make inside make prints "Entering directory" lines and inherits its flags
+    env = {k: v for k, v in os.environ.items() if k not in ("MAKEFLAGS", "MFLAGS", "MAKELEVEL", "MAKEOVERRIDES")}
     done = subprocess.run(
-        ["make", "-n", "-B", *args, f"VENV={tmp_path / 'venv'}"], cwd=ROOT, capture_output=True, text=True
+        ["make", "--no-print-directory", "-n", "-B", *args, f"VENV={tmp_path / 'venv'}"],
+        cwd=ROOT, capture_output=True, text=True, env=env,
     )
     assert done.returncode == 0, done.stderr
     return done.stdout.splitlines()
