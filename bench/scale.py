@@ -16,7 +16,8 @@ first run builds them, about an hour of CPU on 2 cores for 1M). For each library
   of queries whose top-3 (ids in order) is the exhaustive one. ``needed_candidates`` is, per query, the coarse
   rank that C must reach for the whole exhaustive top-10 to be candidates (the margin of the rule for C);
 * **memory**: ``index_bytes``, the in-memory index (`app.store.index.IndexSnapshot`: dictionaries, ids, names,
-  labels, thumbnail flags, with a distinct name and label string per row as the database returns them).
+  labels, thumbnail flags, bag-of-features histograms; a distinct name per row, the labels shared as
+  `ShapeIndex` keeps them), by column in ``index_bytes_by_column``.
 
     python -m bench.scale --shapes 100000 1000000 --json     # one JSON line per size
     python -m bench.scale --shapes 100000 --study 128 256 512 1024   # needed C per coarse sample size
@@ -33,7 +34,6 @@ import resource
 import statistics
 import sys
 import time
-import tracemalloc
 
 import numba
 import numpy as np
@@ -85,24 +85,29 @@ def exhaustive_top(dictionaries: np.ndarray, query: Query, k: int) -> tuple[np.n
     return p[best], d[best]
 
 
-def index_bytes(dictionaries: np.ndarray, sources: np.ndarray) -> int:
-    """Bytes of the `IndexSnapshot` the API would hold for this library (tracemalloc for the Python objects)."""
-    from app.store.index import IndexSnapshot
+def index_bytes(dictionaries: np.ndarray, sources: np.ndarray) -> dict:
+    """Bytes of the `IndexSnapshot` the API would hold for this library, by column: the arrays' buffers plus,
+    for the object columns, each distinct str once (a name per row; the labels shared, as `ShapeIndex` keeps
+    them), counted by ``sys.getsizeof`` rounded up to pymalloc's 8-byte blocks."""
+    from app.store.index import IndexSnapshot, _objects, _shared
+    from sparseshape.bof import N_WORDS
 
     labels_of = load_base().labels
-    tracemalloc.start()
-    ids = np.arange(1, dictionaries.shape[0] + 1, dtype=np.int64)
-    labels = np.empty(ids.size, dtype=object)
-    labels[:] = [(labels_of[s] + " ")[:-1] for s in sources]  # a distinct str per row, as rows are read
-    names = np.empty(ids.size, dtype=object)
-    names[:] = [f"shape-{i:07d}.off" for i in ids]
-    snapshot = IndexSnapshot(
-        ids, dictionaries, labels, names, np.zeros(ids.size, dtype=bool), np.full((ids.size, 64), np.nan, np.float32)
-    )
-    held = tracemalloc.get_traced_memory()[0]
-    tracemalloc.stop()
-    assert snapshot.size == dictionaries.shape[0]
-    return int(dictionaries.nbytes + held)
+    S = dictionaries.shape[0]
+    ids = np.arange(1, S + 1, dtype=np.int64)
+    labels = _objects(_shared([(labels_of[s] + " ")[:-1] for s in sources.tolist()]))  # a new str per row read
+    names = _objects([f"shape-{i:07d}.off" for i in ids.tolist()])
+    bof = np.full((S, N_WORDS), np.nan, dtype=np.float32)
+    snapshot = IndexSnapshot(ids, dictionaries, labels, names, np.zeros(S, dtype=bool), bof)
+
+    def strings(column: np.ndarray) -> int:
+        distinct = {id(v): v for v in column.tolist() if v is not None}
+        return column.nbytes + sum(-(-sys.getsizeof(v) // 8) * 8 for v in distinct.values())
+
+    parts = {name: int(getattr(snapshot, name).nbytes) for name in ("ids", "dictionaries", "thumbnails", "bof")}
+    parts["labels"] = strings(snapshot.labels)
+    parts["names"] = strings(snapshot.names)
+    return {"index_bytes": sum(parts.values()), "index_bytes_by_column": parts}
 
 
 def timed(function, *args, **kwargs):
@@ -279,7 +284,7 @@ def main() -> None:
         if not args.skip_timing:
             row.update(timing_rows(dictionaries, params, args.repeats, args.exhaustive_slice))
         row.update(safety_rows(dictionaries, queries, params))
-        row["index_bytes"] = index_bytes(dictionaries, sources)
+        row.update(index_bytes(dictionaries, sources))
         row["max_rss_bytes"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
         info["load_1min_end"] = os.getloadavg()[0]
         info["numba_threads"] = numba.get_num_threads()

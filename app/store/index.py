@@ -146,7 +146,7 @@ class ShapeIndex:
         if snap.size == 0:  # the empty snapshot's (10, 12) is only a default: take the rows' own (d, K)
             snap = empty_snapshot(*((fresh[0].n_times, fresh[0].n_atoms) if fresh else (10, 12)))
         new_dicts = _dictionaries(fresh, snap.dictionaries.shape[1:])
-        labels = _objects([r.label for r in fresh])
+        labels = _objects(_shared([r.label for r in fresh]))
         names = _objects([r.name for r in fresh])
         thumbnails = np.array([bool(r.thumbnail_key) for r in fresh], dtype=bool)
         bofs = _bofs(fresh)
@@ -205,6 +205,13 @@ def _bofs(rows: Sequence[Any]) -> np.ndarray:
         if r.bof is not None and len(r.bof) == 4 * N_WORDS:
             out[i] = np.frombuffer(r.bof, dtype=np.float32)
     return out
+
+
+def _shared(values: list[str | None]) -> list[str | None]:
+    """One str object per distinct value: a label repeats over many rows, and each row read from the database
+    is a new str (~55 bytes; 55 MB at 1M shapes otherwise)."""
+    seen: dict[str, str] = {}
+    return [None if v is None else seen.setdefault(v, v) for v in values]
 
 
 def _objects(values: list[object]) -> np.ndarray:

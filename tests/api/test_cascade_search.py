@@ -100,6 +100,8 @@ def _exhaustive(services, descriptors, label=None, leave_out=None, k=10):
 
 
 def _ranking(body):
+    # the library's shapes have no bag-of-features histogram, so every query is ranked by eq. 9 (docs/method.md §7)
+    assert body["ranking"] == "raw", body.get("ranking_reason")
     return [m["shape_id"] for m in body["matches"]], [m["distance"] for m in body["matches"]]
 
 
@@ -112,6 +114,12 @@ def test_search_by_upload_gives_the_exhaustive_top_k_to_the_last_bit(app_client,
     descriptors = services.queries.get(body["query_handle"]).descriptors
     assert _ranking(body) == _exhaustive(services, descriptors, k=5)
     assert body["database_size"] == services.index.snapshot().size
+
+
+def test_the_index_keeps_one_label_string_per_label(app_client):
+    _, services = app_client
+    labels = services.index.snapshot().labels
+    assert len({id(label) for label in labels}) == len(set(labels)) == len(SHAPE_CLASSES)
 
 
 def test_a_label_filter_narrows_the_library_before_the_coarse_stage(app_client, cascades):

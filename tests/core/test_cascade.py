@@ -191,6 +191,26 @@ def test_sample_query_represents_each_cell_by_its_mean_weighted_by_its_share(lib
     assert np.allclose(np.sort(repeated.descriptors, axis=0), np.sort(X[:3], axis=0), rtol=0, atol=1e-15)
 
 
+def test_a_slice_of_the_library_gets_the_same_bytes(library):
+    """What a shard of the library would compute: coarse and exact scores per dictionary do not depend on which
+    other dictionaries are scored with it, so per-slice candidates merge into the whole library's."""
+    stack, ids, queries = library
+    X = queries[4]
+    sample = sample_query(X, 64)
+    whole = coarse_scores(stack, sample)
+    halves = [slice(0, 150), slice(150, None)]
+    assert np.concatenate([coarse_scores(stack[h], sample) for h in halves]).tobytes() == whole.tobytes()
+    C = NARROW.candidates(5, stack.shape[0])
+    merged = []
+    for h in halves:  # each slice with the whole library's C: its candidates include the whole's in that slice
+        part = coarse_to_fine(stack[h], X, 5, params=dataclasses.replace(NARROW, min_candidates=C))
+        merged += [(d, i) for d, i in zip(part.distances, ids[h][part.positions], strict=True)]
+    best = sorted(merged, key=lambda pair: (pair[0], pair[1]))[:5]
+    full = coarse_to_fine(stack, X, 5, params=NARROW)
+    assert [i for _, i in best] == ids[full.best(ids, 5)].tolist()
+    assert [d for d, _ in best] == full.dense()[full.best(ids, 5)].tolist()
+
+
 def test_coarse_scores_with_every_descriptor_equal_eq9(library):
     stack, _, queries = library
     X = queries[0]
