@@ -19,8 +19,10 @@ COPY app ./app
 COPY workers ./workers
 COPY migrations ./migrations
 COPY bench ./bench
+# EXTRAS="[ray]": the image of docker-compose.yml's `ray` profile (sharded scoring); the default image has no Ray
+ARG EXTRAS=""
 RUN rm -rf app/web/node_modules \
- && pip install . \
+ && pip install ".${EXTRAS}" \
  && useradd --create-home --uid 10001 sparseshape \
  && mkdir -p /data \
  && chown sparseshape /data

@@ -22,7 +22,7 @@ $(RUNTIME): pyproject.toml setup.cfg | $(PY)
 	touch $@
 
 $(DEV): pyproject.toml setup.cfg | $(PY)
-	$(PY) -m pip install -q -e '.[test,bench]'
+	$(PY) -m pip install -q -e '.[test,bench,ray]'
 	touch $@ $(RUNTIME)
 
 # three.js is committed under app/web/static/vendor/ (with its licence), so neither `make run` nor a wheel needs

@@ -56,6 +56,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             stop.set()
             refresher.join(timeout=5)
             services.pool.shutdown()
+            if services.shards is not None:
+                services.shards.close()
             services.engine.dispose()
 
     app = _Service(

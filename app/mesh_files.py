@@ -52,10 +52,13 @@ _TEXT_FORMATS = frozenset({"off", "obj", "gltf"})
 
 @dataclass(frozen=True)
 class MeshLimits:
-    """The most vertices and faces a file may declare, and a parsed mesh may have."""
+    """The most vertices and faces a file may declare, and a parsed mesh may have; and ``vertex_budget``, the most
+    vertices a query is described with (``SPARSESHAPE_VERTEX_BUDGET``, `sparseshape.budget`; 0: no budget). A
+    mesh over ``max_vertices`` is refused, one between the two is simplified."""
 
     max_vertices: int
     max_faces: int
+    vertex_budget: int = 0
 
 
 def json_depth(text: str) -> int:

@@ -18,6 +18,8 @@ if TYPE_CHECKING:  # the numeric core is imported lazily so `app.settings` stays
 Preset = Literal["paper", "robust"]
 LogFormat = Literal["json", "text"]  # json: one object per line, request_id/job_id
 LogLevel = Literal["CRITICAL", "ERROR", "WARNING", "INFO", "DEBUG"]  # any case in the environment
+MIN_VERTEX_BUDGET = 200  # ``sparseshape.budget.MIN_VERTEX_BUDGET`` (a test checks; the core is not imported here)
+Scoring = Literal["local", "ray"]
 
 
 class SettingsError(ValueError):
@@ -48,7 +50,10 @@ class Settings(BaseSettings):
     max_faces: int = 1_000_000
     top_k_max: int = 100
     mesh_view_max_faces: int = 300_000  # GET /v1/shapes/{id}/mesh refuses larger meshes
-    query_pool_size: int = 1  # processes computing query descriptors for the API (bounded)
+    # processes computing query descriptors for the API (bounded). 2, with one describe in flight per client
+    # (client_max_inflight): a client posting the largest queries holds one process, never both (issue 16 part 4;
+    # measured in docs/reliability.md: small client p99 0.39 s beside it, 15.1 s with one process)
+    query_pool_size: int = 2
     query_timeout_s: float = 300.0
 
     # search index
@@ -56,6 +61,16 @@ class Settings(BaseSettings):
     # Libraries of at most this many searchable shapes (after a label filter) are scored exhaustively; above,
     # coarse-to-fine (`sparseshape.cascade`, docs/method.md §5): the same top results, in a fraction of the time.
     exhaustive_up_to: int = 5_000
+
+    # sharded scoring (issue 14 part 2; docs/architecture.md "Sharded scoring on Ray"). "local": the API process
+    # scores every query itself. "ray": SPARSESHAPE_RAY_SHARDS actors on the Ray cluster at SPARSESHAPE_RAY_ADDRESS
+    # each hold the shapes with id % shards == their number and score their slice; the API merges them (the same
+    # ids and distances as "local"). An empty address starts a Ray of this machine's own (development, tests);
+    # "auto" joins the cluster this host is a node of. Ray is imported only with "ray" (`pip install '.[ray]'`).
+    scoring: Scoring = "local"
+    ray_address: str = ""
+    ray_shards: int = 2
+    ray_shard_cpus: float = 1.0  # Ray CPUs each shard reserves, and its kernel's threads (at least one)
 
     # workers
     worker_concurrency: int = 1
@@ -77,10 +92,16 @@ class Settings(BaseSettings):
     job_timeout_s: float = 1_800.0  # a job still describing after this fails with the reason (0: no budget)
 
     # fairness between clients (issue 16), per API process: a client is its API key, else its address
-    client_max_inflight: int = 2  # query describes of one client running at once in the query pool
+    client_max_inflight: int = 1  # query describes of one client running at once in the query pool
     client_max_queued: int = 8  # of one client waiting for the pool, in arrival order; beyond: 429
     client_rate_per_s: float = 50.0  # token bucket for searches and uploads (0: no rate limit)
     client_burst: int = 100
+
+    # compute budget (issue 16 part 1; docs/reliability.md has the measurements): a cleaned mesh with more vertices
+    # than this is simplified (`sparseshape.budget`: quadric decimation that keeps the boundary and the band along
+    # it) before it is described, for queries and stored shapes alike, after the SPARSESHAPE_MAX_VERTICES check;
+    # the uploaded file is still what is stored and served. 0: off; else at least MIN_VERTEX_BUDGET.
+    vertex_budget: int = 20_000
 
     log_level: LogLevel = "INFO"
     log_format: LogFormat = "json"
@@ -119,6 +140,15 @@ class Settings(BaseSettings):
             raise ValueError("memory ceilings, SPARSESHAPE_JOB_TIMEOUT_S and _CLIENT_RATE_PER_S must be >= 0")
         if self.exhaustive_up_to < 0:
             raise ValueError(f"SPARSESHAPE_EXHAUSTIVE_UP_TO must be >= 0, got {self.exhaustive_up_to}")
+        if self.vertex_budget != 0 and self.vertex_budget < MIN_VERTEX_BUDGET:
+            raise ValueError(
+                f"SPARSESHAPE_VERTEX_BUDGET must be 0 (off) or at least {MIN_VERTEX_BUDGET}, got {self.vertex_budget}"
+            )
+        if self.ray_shards < 1 or not self.ray_shard_cpus > 0:
+            raise ValueError(
+                f"SPARSESHAPE_RAY_SHARDS must be >= 1 and SPARSESHAPE_RAY_SHARD_CPUS > 0, got {self.ray_shards} "
+                f"and {self.ray_shard_cpus}"
+            )
         return self
 
     @property

@@ -1,12 +1,13 @@
 """Issue 16's scenario, measured: one client keeps posting the largest allowed query while another posts a small
 one every half second; prints the small client's p50/p99 with and without the fairness rules.
 
-    .venv/bin/python -m bench.fairness [--seconds 60] [--max-vertices 20000] [--pool-size 2]
+    .venv/bin/python -m bench.fairness [--seconds 60] [--max-vertices 20000] [--pool-size 2] [--vertex-budget N]
 
 "with": the two clients use different API keys (their own queues; one query of each in flight at once).
 "without": both anonymous from one address, so they are one client to the rules and share its arrival order,
 which is how every query waited before issue 16 (one FIFO for all). Each case starts a fresh API (SQLite, no
-worker) and runs the same load.
+worker) and runs the same load. ``--vertex-budget`` (default: the setting's default; 0: off) is the compute budget
+the big query is simplified to before it is described (`sparseshape.budget`).
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ def run_case(fair: bool, args: argparse.Namespace) -> str:
             api_keys=list(KEYS),
             query_timeout_s=600.0,
             log_level="WARNING",
+            vertex_budget=args.vertex_budget,
         )
         upgrade(settings)
         service = start_service(settings, workers=0)
@@ -64,9 +66,13 @@ def main() -> None:
     parser.add_argument("--max-vertices", type=int, default=20_000)
     parser.add_argument("--pool-size", type=int, default=2)
     parser.add_argument("--big-threads", type=int, default=3, help="the big client's concurrent posts")
+    parser.add_argument("--vertex-budget", type=int, default=Settings().vertex_budget, help="0: no budget")
+    parser.add_argument("--only", choices=("with", "without"), default=None, help="run one case only")
     args = parser.parse_args()
-    rows = [run_case(fair, args) for fair in (False, True)]
-    print(f"pool {args.pool_size}, big query {args.max_vertices} vertices x {args.big_threads}, {args.seconds:g} s")
+    cases = [fair for fair in (False, True) if args.only is None or args.only == ("with" if fair else "without")]
+    rows = [run_case(fair, args) for fair in cases]
+    print(f"pool {args.pool_size}, big query {args.max_vertices} vertices x {args.big_threads}, budget "
+          f"{args.vertex_budget or 'off'}, {args.seconds:g} s")
     print("rules     p50 s    p99 s  small  small statuses  big statuses           peak MB")
     for row in rows:
         print(row)

@@ -22,6 +22,7 @@ first run builds them, about an hour of CPU on 2 cores for 1M). For each library
     python -m bench.scale --shapes 100000 1000000 --json     # one JSON line per size
     python -m bench.scale --shapes 100000 --study 128 256 512 1024   # needed C per coarse sample size
     python -m bench.scale_library 1000000                      # only build the cache
+    python -m bench.scale --shapes 100000 --ray --json         # instead: 1 vs 2 Ray shard actors (bench.scale_ray)
 """
 
 from __future__ import annotations
@@ -262,17 +263,32 @@ def main() -> None:
     parser.add_argument("--study", type=int, nargs="*", default=None,
                         help="instead of timing: the C needed at these sample sizes")
     parser.add_argument("--skip-timing", action="store_true")
+    parser.add_argument("--ray", action="store_true",
+                        help="instead: sharded scoring on a local Ray (bench.scale_ray; pip install '.[ray]')")
+    parser.add_argument("--shards", type=int, nargs="+", default=[1, 2], help="shard actors to compare (--ray)")
+    parser.add_argument("--synthetic", action="store_true",
+                        help="--ray: random unit-atom dictionaries, not the cached library (timing and identity only)")
     args = parser.parse_args()
     overrides = {k: v for k, v in (("sample", args.sample), ("min_candidates", args.min_candidates),
                                    ("per_result", args.per_result), ("share", args.share)) if v is not None}
     params = dataclasses.replace(CascadeParams(), **overrides)
-    build_library(max(args.shapes))
+    if not (args.ray and args.synthetic):
+        build_library(max(args.shapes))
     counts = args.recall_queries or [200 if s <= 200_000 else 40 for s in args.shapes]
     if len(counts) == 1:
         counts = counts * len(args.shapes)
     for S, count in zip(args.shapes, counts, strict=True):
         started = time.perf_counter()
         info = machine()
+        if args.ray:
+            from bench.scale_ray import ray_rows, synthetic_library
+
+            dictionaries = synthetic_library(S) if args.synthetic else library(S)[0]
+            row = {"shapes": S, "synthetic": args.synthetic, "cascade": dataclasses.asdict(params),
+                   "ray": ray_rows(dictionaries, args.shards, args.repeats, params), "machine": info}
+            row["wall_s"] = round(time.perf_counter() - started, 1)
+            print(json.dumps(row), flush=True)
+            continue
         dictionaries, sources = library(S)
         queries = recall_queries(count)
         if args.study is not None:

@@ -49,6 +49,11 @@ class Ranking:
         Share of a query's descriptors averaged for a query with a boundary: those reconstructed best.
     csls_k : int
         Neighbours in the ``csls`` mean.
+    symmetric : bool
+        Rank a complete query (no boundary) by the mean of both directions of eq. 9: the query's descriptors
+        under the candidate's dictionary and the candidate's descriptors under the query's (`symmetrised`). A hub
+        dictionary explains the query well, but the query's dictionary explains the hub's varied descriptors
+        badly. Never for a query with a boundary: a partial query's dictionary lacks what it is missing.
     """
 
     calibration: str = "none"
@@ -56,6 +61,7 @@ class Ranking:
     trim: float = 1.0
     csls_k: int = 10
     fusion: float = 0.0
+    symmetric: bool = False
 
     def __post_init__(self) -> None:
         if self.calibration not in CALIBRATIONS:
@@ -79,6 +85,15 @@ class Ranking:
 
     def trims(self, has_boundary: bool) -> bool:
         return has_boundary and self.trim < 1
+
+
+def symmetrised(forward: np.ndarray) -> np.ndarray:
+    """``(D + D.T) / 2`` of a square matrix of eq. 9 distances, ``D[i, j]`` the error of shape i's descriptors
+    under shape j's dictionary: each pair's distance in both directions, averaged."""
+    D = np.asarray(forward, dtype=np.float64)
+    if D.ndim != 2 or D.shape[0] != D.shape[1]:
+        raise ValueError(f"a square matrix of distances is needed; got shape {D.shape}")
+    return (D + D.T) / 2
 
 
 def trimmed_mean(errors: np.ndarray, trim: float) -> float:

@@ -42,9 +42,10 @@ def test_make_run_takes_a_port_and_installs_the_runtime_dependencies_only(tmp_pa
     assert default[-1].endswith("serve --host 127.0.0.1 --port 8000"), default
 
 
-def test_make_test_installs_the_test_and_bench_extras(tmp_path: Path):
+def test_make_test_installs_the_test_bench_and_ray_extras(tmp_path: Path):
     commands = make_dry_run(tmp_path, "test")
-    assert any(".[test,bench]" in c for c in installs(commands)), installs(commands)
+    extras = [set(e.split(",")) for c in installs(commands) for e in re.findall(r"\.\[([^\]]*)\]", c)]
+    assert any({"test", "bench", "ray"} <= e for e in extras), installs(commands)  # the Ray tests run in CI
     assert not [c for c in commands if "npm" in c], commands
 
 
@@ -57,6 +58,24 @@ def test_compose_has_no_default_api_key_and_refuses_to_start_without_one():
     services = yaml.safe_load(text)["services"]
     for name in ("api", "worker", "migrate"):
         assert "SPARSESHAPE_API_KEYS" in services[name]["environment"], name  # through the shared anchor
+
+
+def test_compose_ray_profile_is_a_head_a_worker_and_an_api_pointed_at_them():
+    services = yaml.safe_load((ROOT / "docker-compose.yml").read_text())["services"]
+    ray = {name for name, service in services.items() if "ray" in service.get("profiles", [])}
+    assert ray == {"ray-head", "ray-worker", "api-ray"}, ray
+    assert all("profiles" not in services[name] for name in ("postgres", "migrate", "api", "worker"))
+    assert len({services[name]["image"] for name in ray}) == 1  # one image with Ray for the three
+    assert all(services[name]["build"]["args"]["EXTRAS"] == "[ray]" for name in ray)
+    assert "ARG EXTRAS" in (ROOT / "Dockerfile").read_text() and "pip install \".${EXTRAS}\"" in (
+        ROOT / "Dockerfile").read_text()
+    assert "--head" in services["ray-head"]["command"]
+    assert "--address=ray-head:6379" in services["ray-worker"]["command"]
+    api = services["api-ray"]
+    assert api["environment"]["SPARSESHAPE_SCORING"] == "ray" and api["environment"]["SPARSESHAPE_RAY_ADDRESS"]
+    assert "ray start --address=ray-head:6379" in api["command"][-1] and "sparseshape serve" in api["command"][-1]
+    assert {"SPARSESHAPE_API_KEYS", "SPARSESHAPE_DATABASE_URL"} <= set(api["environment"])
+    assert api["ports"] != services["api"]["ports"]  # both APIs can run at once
 
 
 def test_compose_config_fails_without_a_key_where_docker_compose_is_installed(tmp_path: Path):

@@ -24,6 +24,7 @@ log = logging.getLogger("sparseshape.worker")
 def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
     """Describe the job's shape; store the results in one transaction (idempotent: a re-run replaces them)."""
     from sparseshape import describe, load_mesh
+    from sparseshape.budget import apply_vertex_budget
 
     with Session(ctx.engine) as session:
         shape = session.get(Shape, job.shape_id) if job.shape_id is not None else None
@@ -31,8 +32,13 @@ def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
             raise LeaseLost(f"shape {job.shape_id} was deleted")
         shape_id, file_key, file_format = shape.id, shape.file_key, shape.format
 
-    mesh = load_mesh(ctx.blobs.get(file_key), file_format)
     params = ctx.settings.params()
+    uploaded = load_mesh(ctx.blobs.get(file_key), file_format)
+    started = time.perf_counter()
+    budgeted = apply_vertex_budget(uploaded, ctx.settings.vertex_budget, band_rings=params.boundary_rings)
+    simplify_s = time.perf_counter() - started
+    del uploaded  # over the budget, the full-size mesh is not needed any more
+    mesh = budgeted.mesh  # what is described, stored as the shape's mesh and drawn; the original file stays
     description = describe(mesh, params)
     if description.dictionary is None:
         raise RuntimeError("describe() returned no dictionary")
@@ -51,9 +57,11 @@ def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
     thumbnail = render_thumbnail_or_none(mesh.vertices, mesh.faces)
     thumbnail_key = ctx.blobs.put(thumbnail) if thumbnail else None
 
-    results = _results(description, descriptors_key, mesh_key, thumbnail_key)
+    results = _results(description, descriptors_key, mesh_key, thumbnail_key, budgeted.simplified_from_vertices)
     if bof is not None:
         results.timings["bof"] = round(bof_s, 4)
+    if budgeted.simplified:
+        results.timings["simplify"] = round(simplify_s, 4)
 
     def write(session: Session) -> None:  # ctx.complete runs it in the transaction that marks the job done
         mark_ready(session, shape_id, results)
@@ -114,9 +122,14 @@ def warm_up(params: Params) -> float | None:
 
 
 def _results(
-    description: ShapeDescription, descriptors_key: str, mesh_key: str, thumbnail_key: str | None
+    description: ShapeDescription,
+    descriptors_key: str,
+    mesh_key: str,
+    thumbnail_key: str | None,
+    simplified_from_vertices: int | None = None,
 ) -> ShapeResults:
-    """The description's summary as stored on the shape (plain Python numbers, timings to 0.1 ms)."""
+    """The description's summary as stored on the shape (plain Python numbers, timings to 0.1 ms);
+    ``simplified_from_vertices``: the cleaned mesh's vertex count when the vertex budget simplified it."""
     return ShapeResults(
         n_vertices=int(description.n_vertices),
         n_faces=int(description.n_faces),
@@ -130,6 +143,7 @@ def _results(
         descriptors_key=descriptors_key,
         mesh_key=mesh_key,
         thumbnail_key=thumbnail_key,
+        simplified_from_vertices=simplified_from_vertices,
     )
 
 

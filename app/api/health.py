@@ -1,4 +1,5 @@
-"""/healthz (the process answers) and /readyz (database reachable, migrations at head)."""
+"""/healthz (the process answers) and /readyz (database reachable, migrations at head, and with
+``SPARSESHAPE_SCORING=ray`` every shard loaded)."""
 
 from __future__ import annotations
 
@@ -34,4 +35,9 @@ def readyz(services: ServicesDep) -> Readiness | JSONResponse:
     if revision != head:
         detail = f"database at migration {revision}, code expects {head}; run `sparseshape migrate`"
         return JSONResponse(error_body("MigrationsPending", detail), status_code=503)
+    if services.shards is not None:
+        _, problems = services.shards.status()
+        if problems:
+            detail = f"{len(problems)} of {services.shards.n} shards cannot score: " + "; ".join(map(str, problems))
+            return JSONResponse(error_body("ShardsNotLoaded", detail), status_code=503)
     return Readiness(status="ready", database="ok", revision=revision, head=head)

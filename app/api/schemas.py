@@ -44,6 +44,12 @@ class ShapeRecord(BaseModel):
     training_error: float | None
     params_version: str | None
     timings: dict[str, float] | None
+    simplified_from_vertices: int | None = Field(
+        default=None,
+        description="the cleaned mesh's vertex count before it was simplified to `n_vertices` to fit the compute "
+        "budget (SPARSESHAPE_VERTEX_BUDGET); null when it was described as uploaded. The original file "
+        "(`file_url`) is unchanged; `mesh_url` serves the mesh that was described",
+    )
     file_url: str
     mesh_url: str
     thumbnail_url: str | None
@@ -82,6 +88,7 @@ class ShapeRecord(BaseModel):
             training_error=shape.training_error,
             params_version=shape.params_version,
             timings=shape.timings,
+            simplified_from_vertices=shape.simplified_from_vertices,
             file_url=f"{base}/file",
             mesh_url=f"{base}/mesh",
             thumbnail_url=f"{base}/thumbnail.png" if shape.thumbnail_key else None,

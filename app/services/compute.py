@@ -487,6 +487,10 @@ def describe_upload(data: bytes, fmt: str, params: Any, limits: Any = None) -> D
     With ``params.min_piece_share`` set, cleaning keeps every connected piece and `describe_query` describes
     those the rule admits (`sparseshape.pieces`); the mesh that comes back is then every piece. Otherwise the
     largest component only, as stored shapes are cleaned.
+
+    Above ``limits.vertex_budget`` vertices (after the ``max_vertices`` check) the cleaned mesh is simplified first
+    (`sparseshape.budget`, timed as ``simplify``); the descriptors, the bag-of-features and the mesh that comes
+    back are then all of the simplified mesh, and ``info.simplified_from_vertices`` says from how many vertices.
     """
     import numpy as np
 
@@ -496,17 +500,33 @@ def describe_upload(data: bytes, fmt: str, params: Any, limits: Any = None) -> D
     started = time.perf_counter()
     keep = "largest" if params is None or params.min_piece_share is None else "pieces"
     mesh = _load_checked(data, fmt, limits, keep)
+    budgeted, simplify_s = _within_budget(mesh, limits, keep, params)
+    mesh = budgeted.mesh
     query = describe_query(mesh, params)
+    if budgeted.simplified:
+        query.timings["simplify"] = simplify_s
     bof = _query_bof(mesh, query, params)
     return DescribedQuery(
         descriptors=query.descriptors,
         kept_vertices=np.asarray(query.kept_vertices),
         vertices=np.round(np.asarray(mesh.vertices, dtype=np.float64), 6),
         faces=np.asarray(mesh.faces),
-        info=QueryInfo.of_description(query),
+        info=QueryInfo.of_description(query, simplified_from_vertices=budgeted.simplified_from_vertices),
         describe_s=time.perf_counter() - started,
         bof=bof,
     )
+
+
+def _within_budget(mesh: Any, limits: Any, keep: str, params: Any) -> tuple[Any, float]:
+    """``sparseshape.budget.apply_vertex_budget`` under ``limits.vertex_budget`` (none without limits), with the
+    band the parameters exclude kept, and the seconds it took."""
+    from sparseshape.budget import apply_vertex_budget
+
+    started = time.perf_counter()
+    budget = 0 if limits is None else limits.vertex_budget
+    rings = 1 if params is None else params.boundary_rings
+    budgeted = apply_vertex_budget(mesh, budget, keep=keep, band_rings=rings)
+    return budgeted, time.perf_counter() - started
 
 
 def _query_bof(mesh: Any, query: Any, params: Any) -> Any:

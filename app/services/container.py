@@ -17,6 +17,7 @@ from app.store.db import make_engine, session_factory
 from app.store.index import ShapeIndex
 
 if TYPE_CHECKING:
+    from app.services.shards import ShardSet
     from sparseshape import Params
 
 
@@ -34,16 +35,23 @@ class Services:
     pool: QueryPool
     scorer: Scorer
     queries: QueryCache = field(default_factory=QueryCache)
+    shards: ShardSet | None = None  # SPARSESHAPE_SCORING=ray: the shard actors that score (app.services.shards)
 
     @property
     def limits(self) -> MeshLimits:
-        """What an uploaded mesh may declare and have (``SPARSESHAPE_MAX_VERTICES`` / ``_MAX_FACES``)."""
-        return MeshLimits(self.settings.max_vertices, self.settings.max_faces)
+        """What an uploaded mesh may declare and have (``SPARSESHAPE_MAX_VERTICES`` / ``_MAX_FACES``), and the
+        vertex budget a query is described under (``SPARSESHAPE_VERTEX_BUDGET``)."""
+        return MeshLimits(self.settings.max_vertices, self.settings.max_faces, self.settings.vertex_budget)
 
 
 def build_services(settings: Settings) -> Services:
     params = settings.params()
     engine = make_engine(settings)
+    shards = None
+    if settings.scoring == "ray":  # Ray is imported only here
+        from app.services.shards import ShardSet
+
+        shards = ShardSet.start(settings)
     return Services(
         settings=settings,
         params=params,
@@ -54,4 +62,5 @@ def build_services(settings: Settings) -> Services:
         index=ShapeIndex(engine, params.version, min_interval_s=settings.index_refresh_s),
         pool=QueryPool.from_settings(settings),
         scorer=Scorer(settings.query_timeout_s, exhaustive_up_to=settings.exhaustive_up_to),
+        shards=shards,
     )

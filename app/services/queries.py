@@ -70,11 +70,18 @@ class QueryInfo(BaseModel):
     timings: dict[str, float] | None = Field(
         default=None, exclude_if=_is_none, description="seconds per describe stage (uploads only)"
     )
+    simplified_from_vertices: int | None = Field(
+        default=None, exclude_if=_is_none,
+        description="the cleaned query's vertex count before it was simplified to `vertices` to fit the compute "
+        "budget (SPARSESHAPE_VERTEX_BUDGET); absent when it was described as uploaded",
+    )
 
     @classmethod
-    def of_description(cls, query: ShapeDescription) -> QueryInfo:
-        """An uploaded query, as ``describe_query`` described it."""
+    def of_description(cls, query: ShapeDescription, *, simplified_from_vertices: int | None = None) -> QueryInfo:
+        """An uploaded query, as ``describe_query`` described it (``simplified_from_vertices``: the cleaned
+        mesh's vertex count when it was simplified to fit the vertex budget first)."""
         return cls(
+            simplified_from_vertices=simplified_from_vertices,
             vertices=int(query.n_vertices),
             faces=int(query.n_faces),
             descriptors=int(query.descriptors.shape[0]),
@@ -96,6 +103,7 @@ class QueryInfo(BaseModel):
             boundary_vertices_excluded=shape.boundary_vertices_excluded,
             components_removed=shape.components_removed,
             area=shape.area,
+            simplified_from_vertices=shape.simplified_from_vertices,
         )
 
 

@@ -95,8 +95,9 @@ def search_upload(
     described: DescribedQuery = services.pool.run(
         compute.describe_upload, data, fmt, services.params, services.limits
     )
-    distances, score_s = services.scorer.score(
-        candidates.dictionaries, described.descriptors, services.params.sparsity, top_k
+    distances, score_s = _score(
+        services, full, candidates, described.descriptors, top_k, label or None,
+        complete=described.info.boundary_vertices_excluded == 0,
     )
     explained = None
     if isinstance(explain, int) and explain_dictionary is not None:
@@ -142,9 +143,7 @@ def search_similar(
     snapshot = services.index.refresh()
     candidates = snapshot.select(label=label or None)
     # top_k + 1: the shape itself is among the candidates and is dropped in _rank
-    distances, score_s = services.scorer.score(
-        candidates.dictionaries, descriptors, services.params.sparsity, top_k + 1
-    )
+    distances, score_s = _score(services, snapshot, candidates, descriptors, top_k + 1, label or None, complete)
     own = snapshot.position(shape_id)  # its stored histogram, also when another label leaves it out
     query_bof = snapshot.bof[own] if complete and own is not None else None
     return _rank(
@@ -164,6 +163,29 @@ def explain_kept_query(services: Services, *, handle: str, shape_id: int) -> Exp
         raise NotFound(EXPIRED)
     _, dictionary = _searchable_dictionary(services, services.index.refresh(), shape_id)
     return _explain(services, described, shape_id, dictionary)
+
+
+def _score(
+    services: Services,
+    snapshot: IndexSnapshot,
+    candidates: IndexSnapshot,
+    descriptors: np.ndarray,
+    k: int,
+    label: str | None,
+    complete: bool,
+) -> tuple[np.ndarray, float]:
+    """Distances (S,) of ``candidates`` (``snapshot`` with ``label``) for a top-``k``, +inf where a row is not a
+    candidate, and the seconds it took: in this process (`compute.Scorer`), or on the shard actors
+    (``SPARSESHAPE_SCORING=ray``, `app.services.shards`), which give the same distances at the same rows. A
+    query that the preset would fuse (``complete``) gets every scored row's distance from the shards, since the
+    fusion standardises over all of them (`_ranking_scores`)."""
+    if services.shards is None:
+        return services.scorer.score(candidates.dictionaries, descriptors, services.params.sparsity, k)
+    ranking = PRESET_RANKINGS[services.params.preset]
+    return services.shards.score(
+        snapshot, candidates, descriptors, services.params.sparsity, k, label=label,
+        params=services.scorer.cascade, keep_all=ranking.fuses(has_boundary=not complete),
+    )
 
 
 def _searchable_dictionary(

@@ -76,10 +76,18 @@ def empty_snapshot(n_times: int = 10, n_atoms: int = 12) -> IndexSnapshot:
 class ShapeIndex:
     """The ready dictionaries for ``params_version``; factor once (load), query many (snapshot)."""
 
-    def __init__(self, engine: Engine, params_version: str, *, min_interval_s: float = 0.5) -> None:
+    def __init__(
+        self, engine: Engine, params_version: str, *, min_interval_s: float = 0.5, shard: tuple[int, int] | None = None
+    ) -> None:
+        """``shard = (r, n)``: hold only the shapes with ``id % n == r`` (a shard of sharded scoring,
+        ``app.services.shards``); every query of the poll is restricted to them, so the incremental logic below
+        is the same for the whole library and for a shard."""
+        if shard is not None and not (isinstance(shard[1], int) and shard[1] >= 1 and 0 <= shard[0] < shard[1]):
+            raise ValueError(f"`shard` should be (r, n) with 0 <= r < n, got {shard!r}")
         self.engine = engine
         self.params_version = params_version
         self.min_interval_s = min_interval_s
+        self.shard = shard
         self._lock = threading.Lock()
         self._snapshot = empty_snapshot()
         self._last_refresh = 0.0
@@ -107,15 +115,21 @@ class ShapeIndex:
                 Dictionary,
                 (Dictionary.shape_id == Shape.id) & (Dictionary.params_version == self.params_version),
             )
-            .where((Shape.status == ShapeStatus.READY) & (Shape.params_version == self.params_version))
+            .where(self._ready())
         )
+
+    def _ready(self) -> Any:
+        """The ready shapes of this params version (of this shard)."""
+        ready = (Shape.status == ShapeStatus.READY) & (Shape.params_version == self.params_version)
+        if self.shard is not None:
+            ready &= Shape.id % self.shard[1] == self.shard[0]
+        return ready
 
     def _refresh_locked(self, session: Session, reload: bool = False) -> None:
         # Core rows, not ORM ones: the ORM's per-row work was most of the time of a 100k-shape load
         connection = session.connection()
         # shapes only, no join: this runs twice a second (the join cost 10x as much on PostgreSQL at 100k shapes)
-        ready = (Shape.status == ShapeStatus.READY) & (Shape.params_version == self.params_version)
-        stats = select(func.count(), func.max(Shape.updated_at)).where(ready)
+        stats = select(func.count(), func.max(Shape.updated_at)).where(self._ready())
         count, newest = connection.execute(stats).one()
         if count == self._count and newest == self._watermark:
             return
@@ -214,7 +228,7 @@ def _shared(values: list[str | None]) -> list[str | None]:
     return [None if v is None else seen.setdefault(v, v) for v in values]
 
 
-def _objects(values: list[object]) -> np.ndarray:
+def _objects(values: Sequence[object]) -> np.ndarray:
     array = np.empty(len(values), dtype=object)
     array[:] = values
     return array

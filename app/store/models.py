@@ -93,6 +93,9 @@ class Shape(Base):
     training_error: Mapped[float | None] = mapped_column(Float)
     params_version: Mapped[str | None] = mapped_column(String(64), index=True)
     timings: Mapped[dict[str, float] | None] = mapped_column(JSON)
+    # the cleaned mesh's vertex count when it was simplified to fit SPARSESHAPE_VERTEX_BUDGET before describing
+    # (n_vertices is then the simplified count); NULL when described as uploaded, or before the column
+    simplified_from_vertices: Mapped[int | None] = mapped_column(Integer, nullable=True)
     descriptors_key: Mapped[str | None] = mapped_column(String(64))
     mesh_key: Mapped[str | None] = mapped_column(String(64))
     thumbnail_key: Mapped[str | None] = mapped_column(String(64))

@@ -31,6 +31,7 @@ class ShapeResults:
     descriptors_key: str
     mesh_key: str
     thumbnail_key: str | None
+    simplified_from_vertices: int | None = None  # the cleaned mesh's vertex count, when the budget simplified it
 
 
 def mark_processing(session: Session, shape_id: int) -> None:

@@ -53,7 +53,7 @@ from sparseshape.evaluation.tasks import (
     query_task,
 )
 from sparseshape.pipeline import Params
-from sparseshape.ranking import Ranking, calibrate, calibration_stats, fuse
+from sparseshape.ranking import Ranking, calibrate, calibration_stats, fuse, symmetrised
 
 SWEEP_SPARSITIES = (1, 2, 3, 4, 6, 8)
 SWEEP_ATOMS = (12, 24, 48)
@@ -417,7 +417,7 @@ def _complete_queries(
 ) -> list[dict[str, Any]]:
     """Every database shape against all the others (itself left out): one outcome record each."""
     labels = [s.label for s, _ in database]
-    ours = complete
+    ours = symmetrised(complete) if run.ranking.symmetric else complete
     if run.ranking.calibrates(has_boundary=False):
         ours = np.stack([_calibrated(row, complete, i, run.ranking) for i, row in enumerate(complete)])
     if shipped_bof is not None:

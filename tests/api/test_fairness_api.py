@@ -47,7 +47,8 @@ def test_a_client_over_its_rate_gets_429_and_others_do_not(make_settings, live_s
 
 
 def test_a_query_over_the_memory_ceiling_or_the_time_budget_is_413(make_settings, live_service):
-    settings = make_settings("sqlite", query_memory_mb=900, query_timeout_s=60)
+    # the compute budget off: it would simplify the big query to a size that fits (tests/api/test_vertex_budget.py)
+    settings = make_settings("sqlite", query_memory_mb=900, query_timeout_s=60, vertex_budget=0)
     service = live_service(settings, workers=0)
     small = mesh_bytes("torus", 2)
     assert service.search(small).status_code == 200  # a small query fits under the ceiling
@@ -60,7 +61,7 @@ def test_a_query_over_the_memory_ceiling_or_the_time_budget_is_413(make_settings
 
 
 def test_a_query_over_the_time_budget_is_413_and_the_next_one_is_served(make_settings, live_service):
-    service = live_service(make_settings("sqlite", query_timeout_s=2.0), workers=0)
+    service = live_service(make_settings("sqlite", query_timeout_s=2.0, vertex_budget=0), workers=0)
     refused = service.search(big_query())
     assert refused.status_code == 413, refused.text
     assert "took longer than 2 s to describe" in refused.json()["detail"]

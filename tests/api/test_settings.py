@@ -14,6 +14,18 @@ def test_preset_choices_are_the_cores_presets():
     assert set(get_args(Preset)) == set(sparseshape.PRESETS)
 
 
+def test_the_vertex_budget_is_off_or_at_least_the_cores_minimum():
+    from app.settings import MIN_VERTEX_BUDGET
+    from sparseshape.budget import MIN_VERTEX_BUDGET as CORE_MINIMUM
+
+    assert MIN_VERTEX_BUDGET == CORE_MINIMUM
+    assert Settings(vertex_budget=0).vertex_budget == 0
+    assert Settings(vertex_budget=MIN_VERTEX_BUDGET).vertex_budget == MIN_VERTEX_BUDGET
+    for bad in (-5, MIN_VERTEX_BUDGET - 1):
+        with pytest.raises(ValidationError, match="SPARSESHAPE_VERTEX_BUDGET"):
+            Settings(vertex_budget=bad)
+
+
 def test_log_choices_are_what_logging_knows():
     assert set(get_args(LogLevel)) <= set(logging.getLevelNamesMapping())
     assert set(get_args(LogFormat)) == {"json", "text"}

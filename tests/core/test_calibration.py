@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from sparseshape.ranking import Ranking, calibrate, calibration_stats, fuse, trimmed_mean
+from sparseshape.ranking import Ranking, calibrate, calibration_stats, fuse, symmetrised, trimmed_mean
 
 
 def test_trimmed_mean_keeps_the_smallest_share():
@@ -70,3 +70,17 @@ def test_fusion_standardises_each_distance_before_weighting():
     assert Ranking(fusion=0.5).fuses(has_boundary=False) and not Ranking(fusion=0.5).fuses(has_boundary=True)
     with pytest.raises(ValueError):
         Ranking(fusion=1.5)
+
+
+def test_symmetrised_averages_both_directions_and_demotes_a_hub():
+    # shape 2 is a hub: its dictionary explains every shape's descriptors well (column 2 small), but no other
+    # dictionary explains its own varied descriptors (row 2 large)
+    D = np.array([[0.1, 0.5, 0.2], [0.5, 0.1, 0.2], [0.9, 0.9, 0.1]])
+    S = symmetrised(D)
+    np.testing.assert_allclose(S, S.T)
+    assert S[0, 1] == pytest.approx(0.5) and S[0, 2] == pytest.approx(0.55)
+    assert np.argsort(D[0, [1, 2]])[0] == 1  # one direction: shape 0's nearest other shape is the hub
+    assert np.argsort(S[0, [1, 2]])[0] == 0  # both: shape 1
+    with pytest.raises(ValueError, match="square"):
+        symmetrised(np.zeros((2, 3)))
+    assert Ranking().symmetric is False

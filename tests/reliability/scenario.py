@@ -57,6 +57,7 @@ class ScenarioResult:
     small_statuses: Counter[int] = field(default_factory=Counter)
     big_statuses: Counter[int] = field(default_factory=Counter)
     big_latencies_s: list[float] = field(default_factory=list)
+    big_queries: list[dict] = field(default_factory=list)  # the ``query`` of each big search answered 200
     peak_rss_mb: float = 0.0
 
     def percentile(self, q: float) -> float:
@@ -89,20 +90,22 @@ def run_scenario(
     lock = threading.Lock()
     deadline = time.monotonic() + seconds
 
-    def post(client: httpx.Client, data: bytes, headers: dict[str, str] | None) -> tuple[int, float, float]:
+    def post(client: httpx.Client, data: bytes, headers: dict[str, str] | None) -> tuple[httpx.Response, float, float]:
         started = time.monotonic()
         response = client.post("/v1/search", files={"file": ("q.off", data)}, headers=headers or {})
         retry = float(response.headers.get("retry-after", "0") or 0)
-        return response.status_code, time.monotonic() - started, retry
+        return response, time.monotonic() - started, retry
 
     def big_client() -> None:
         with httpx.Client(base_url=base_url, timeout=600) as client:
             while time.monotonic() < deadline:
-                status, took, retry = post(client, big, big_headers)
+                response, took, retry = post(client, big, big_headers)
+                status = response.status_code
                 with lock:
                     result.big_statuses[status] += 1
                     if status == 200:
                         result.big_latencies_s.append(took)
+                        result.big_queries.append(response.json()["query"])
                 if status == 429:
                     time.sleep(min(retry, max(0.0, deadline - time.monotonic())))
 
@@ -110,7 +113,8 @@ def run_scenario(
         with httpx.Client(base_url=base_url, timeout=600) as client:
             while time.monotonic() < deadline:
                 started = time.monotonic()
-                status, took, _ = post(client, small, small_headers)
+                response, took, _ = post(client, small, small_headers)
+                status = response.status_code
                 with lock:
                     result.small_statuses[status] += 1
                     if status == 200:

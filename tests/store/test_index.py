@@ -150,3 +150,27 @@ def test_bag_of_features_rows_follow_their_shapes_and_are_nan_where_none(store):
     assert dogs.ids.tolist() == [b] and np.array_equal(dogs.bof[0], histogram)
     index.remove(a)
     assert np.array_equal(index.snapshot().bof, histogram[None, :])
+
+
+def test_shard_indexes_partition_the_library_by_id_and_follow_it_incrementally(store, settings):
+    """A shard of sharded scoring (`ShapeIndex(shard=(r, n))`): the shapes with id % n == r, by the same poll."""
+    writer, index = store
+    engine = make_engine(settings)
+    shards = [ShapeIndex(engine, "v1", min_interval_s=0.0, shard=(r, 3)) for r in range(3)]
+    with transaction(writer) as session:
+        for i in range(8):
+            _ready_shape(session, i, "cat" if i % 2 else "dog")
+    for round_ in range(2):  # the first load, then an incremental poll after a change
+        whole = index.refresh()
+        parts = [shard.refresh() for shard in shards]
+        assert [p.ids.tolist() for p in parts] == [[i for i in whole.ids.tolist() if i % 3 == r] for r in range(3)]
+        for part in parts:
+            at = np.searchsorted(whole.ids, part.ids)
+            assert part.dictionaries.tobytes() == whole.dictionaries[at].tobytes()
+            assert part.labels.tolist() == whole.labels[at].tolist()
+        with transaction(writer) as session:
+            session.execute(update(Shape).where(Shape.id == int(whole.ids[4])).values(status="failed"))
+            _ready_shape(session, 20 + round_, "cat")
+    engine.dispose()
+    with pytest.raises(ValueError, match="`shard` should be"):
+        ShapeIndex(engine, "v1", shard=(3, 3))
