@@ -144,9 +144,11 @@ PRESETS: dict[str, Params] = {
     # of issue 8 (pooled partial Top-3 +2.2 [+0.9, +3.5] points, complete NN +0.047, FT +0.033), and 1000
     # iterations did worse than 50 (partial -1.5 [-2.8, -0.1], NN -0.038). I-HKS times over the first fifth of
     # [t_min, t_max] instead of the paper's tenth: pooled partial Top-3 +2.2 [+0.9, +3.5] (watertight07 +2.4,
-    # sumner_poses +0.4 [-2.1, +2.9]), complete FT +0.008 [+0.003, +0.012]. Each change changed its version
-    # (r1-5e5677548244 -> r1-a43341858290 -> this one): stored shapes need `sparseshape reindex`.
-    "robust": Params(preset="robust", cap_holes=True, max_iter=50, time_window=0.2),
+    # sumner_poses +0.4 [-2.1, +2.9]), complete FT +0.008 [+0.003, +0.012]; over the first three tenths instead of
+    # the first fifth: pooled partial Top-3 +1.8 [+0.6, +2.9] (watertight07 +2.0 [+0.7, +3.2], sumner_poses +0.0
+    # [-2.4, +2.4]), complete FT +0.005 [+0.001, +0.008]. Each change changed its version (r1-5e5677548244 ->
+    # r1-a43341858290 -> r1-806f7e61eba9 -> this one): stored shapes need `sparseshape reindex`.
+    "robust": Params(preset="robust", cap_holes=True, max_iter=50, time_window=0.3),
 }
 
 
