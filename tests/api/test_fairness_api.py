@@ -25,14 +25,16 @@ def rejections(service, reason: str) -> float:
 
 
 def test_a_client_over_its_rate_gets_429_and_others_do_not(make_settings, live_service):
-    settings = make_settings("sqlite", client_rate_per_s=0.2, client_burst=3, api_keys=[KEY])
+    # one token per 50 s: the fourth search and the forged one are refused even if a loaded machine takes many
+    # seconds for the first searches (at 0.2 a second, 5 s of them refilled a token and the test failed)
+    settings = make_settings("sqlite", client_rate_per_s=0.02, client_burst=3, api_keys=[KEY])
     service = live_service(settings, workers=0)
     query = mesh_bytes("sphere", 2)
     assert [service.search(query).status_code for _ in range(3)] == [200, 200, 200]
     refused = service.search(query)
     assert refused.status_code == 429
     assert refused.json()["error"] == "TooManyRequests" and "a second" in refused.json()["detail"]
-    assert 1 <= int(refused.headers["retry-after"]) <= 5
+    assert 1 <= int(refused.headers["retry-after"]) <= 50
     forged = service.client.post(
         "/v1/search", files={"file": ("q.off", query)}, headers={"Authorization": "Bearer ssk_forged_x"}
     )
