@@ -9,61 +9,26 @@ import dataclasses
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from sqlalchemy import update
-from threadpoolctl import threadpool_limits
 
 import sparseshape.cascade
 from app.main import create_app
-from app.store.db import transaction
-from app.store.models import Shape, utcnow
 from app.store.repositories import ShapeRepository
-from sparseshape import describe, score_many
+from sparseshape import score_many
 from sparseshape.cascade import CascadeParams
-from sparseshape.mesh import clean_mesh
-from sparseshape.pipeline import learn_dictionary
 from sparseshape.similarity import top_k
-from tests.conftest import SHAPE_CLASSES, mesh_bytes, procedural_mesh
+from tests.api.generated_library import seed_library
+from tests.conftest import SHAPE_CLASSES, mesh_bytes
 
 PER_MESH = 40  # K-SVD dictionaries of random halves of each mesh's descriptors, beside its own
 # narrows the 246-shape library for the ~160-480-descriptor procedural queries (S m + C n < S n)
 NARROW = CascadeParams(exhaustive_up_to=0, sample=32, min_candidates=60, per_result=2)
 
 
-def _library(services) -> None:
-    """6 procedural meshes (2 per class), each with its own dictionary and PER_MESH more: 246 ready shapes."""
-    params = dataclasses.replace(services.params, max_iter=20)
-    rng = np.random.default_rng(0)
-    with threadpool_limits(1), transaction(services.writer) as session:
-        repository = ShapeRepository(session)
-        for kind in SHAPE_CLASSES:
-            for variant in (0, 1):
-                mesh = procedural_mesh(kind, variant)
-                described = describe(clean_mesh(mesh.vertices, mesh.faces), params)
-                X = described.descriptors
-                key = services.blobs.put_arrays(descriptors=X)
-                dictionaries = [described.dictionary]
-                for j in range(PER_MESH):
-                    half = X[np.sort(rng.choice(len(X), len(X) // 2, replace=False))]
-                    dictionaries.append(learn_dictionary(half, dataclasses.replace(params, seed=j)).dictionary)
-                for j, dictionary in enumerate(dictionaries):
-                    i = 1000 * (2 * SHAPE_CLASSES.index(kind) + variant) + j
-                    shape, _ = repository.create_with_job(
-                        name=f"{kind}{variant}-{j}", label=kind, sha256=f"{i:064x}", filename=f"s{i}.off",
-                        format="off", size_bytes=1, file_key="0" * 64, metadata_={},
-                    )
-                    session.execute(update(Shape).where(Shape.id == shape.id).values(
-                        status="ready", params_version=services.params.version, descriptors_key=key,
-                        n_vertices=len(mesh.vertices), n_faces=len(mesh.faces), n_descriptors=len(X), area=1.0,
-                        boundary_vertices_excluded=0, components_removed=0, updated_at=utcnow(),
-                    ))
-                    repository.put_dictionary(shape.id, services.params.version, dictionary.astype(np.float32), 0.0)
-
-
 @pytest.fixture(scope="module")
 def app_client(make_settings):
     with TestClient(create_app(make_settings("sqlite", exhaustive_up_to=0))) as client:
         services = client.app.state.services
-        _library(services)
+        seed_library(services, PER_MESH)
         services.index.refresh(force=True)
         yield client, services
 

@@ -10,7 +10,6 @@ scoring locally and one on the shards.
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import signal
 import threading
@@ -19,19 +18,11 @@ import time
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from sqlalchemy import update
-from threadpoolctl import threadpool_limits
 
 from app.main import create_app
-from app.store.db import transaction
-from app.store.models import Shape, utcnow
-from app.store.repositories import ShapeRepository
-from sparseshape import describe
-from sparseshape.bof import global_features
 from sparseshape.cascade import CascadeParams
-from sparseshape.mesh import clean_mesh
-from sparseshape.pipeline import learn_dictionary
 from sparseshape.sharding import plan_query
+from tests.api.generated_library import seed_library
 from tests.conftest import SHAPE_CLASSES, mesh_bytes, procedural_mesh
 
 pytestmark = pytest.mark.slow
@@ -40,41 +31,6 @@ SHARDS = 3
 PER_MESH = 15  # K-SVD dictionaries of random halves of each mesh's descriptors, beside its own: 96 shapes
 # narrows the 96-shape library for the ~160-480-descriptor procedural queries (S m + C n < S n)
 NARROW = CascadeParams(exhaustive_up_to=0, sample=32, min_candidates=30, per_result=2)
-
-
-def _library(services) -> None:
-    """6 procedural meshes (2 per class), each with its own dictionary and PER_MESH more, every one with a
-    bag-of-features histogram (its mesh's, slightly perturbed), so complete queries are ranked fused."""
-    params = dataclasses.replace(services.params, max_iter=20)
-    rng = np.random.default_rng(0)
-    with threadpool_limits(1), transaction(services.writer) as session:
-        repository = ShapeRepository(session)
-        for kind in SHAPE_CLASSES:
-            for variant in (0, 1):
-                mesh = clean_mesh(procedural_mesh(kind, variant).vertices, procedural_mesh(kind, variant).faces)
-                described = describe(mesh, params)
-                X = described.descriptors
-                histogram = global_features(mesh)
-                key = services.blobs.put_arrays(descriptors=X)
-                dictionaries = [described.dictionary]
-                for j in range(PER_MESH):
-                    half = X[np.sort(rng.choice(len(X), len(X) // 2, replace=False))]
-                    dictionaries.append(learn_dictionary(half, dataclasses.replace(params, seed=j)).dictionary)
-                for j, dictionary in enumerate(dictionaries):
-                    i = 1000 * (2 * SHAPE_CLASSES.index(kind) + variant) + j
-                    shape, _ = repository.create_with_job(
-                        name=f"{kind}{variant}-{j}", label=kind, sha256=f"{i:064x}", filename=f"s{i}.off",
-                        format="off", size_bytes=1, file_key="0" * 64, metadata_={},
-                    )
-                    session.execute(update(Shape).where(Shape.id == shape.id).values(
-                        status="ready", params_version=services.params.version, descriptors_key=key,
-                        n_vertices=mesh.n_vertices, n_faces=mesh.n_faces, n_descriptors=len(X), area=1.0,
-                        boundary_vertices_excluded=0, components_removed=0, updated_at=utcnow(),
-                    ))
-                    bof = np.abs(histogram + rng.normal(0, 0.002, histogram.shape)).astype(np.float32)
-                    repository.put_dictionary(
-                        shape.id, services.params.version, dictionary.astype(np.float32), 0.0, bof=bof / bof.sum()
-                    )
 
 
 @pytest.fixture(scope="module")
@@ -93,7 +49,7 @@ def apps(make_settings, ray_cluster):
     settings = make_settings("sqlite", exhaustive_up_to=0)
     sharded = settings.model_copy(update={"scoring": "ray", "ray_shards": SHARDS, "ray_shard_cpus": 1.0})
     with TestClient(create_app(settings)) as local, TestClient(create_app(sharded)) as ray:
-        _library(local.app.state.services)
+        seed_library(local.app.state.services, PER_MESH, histograms=True)
         for client in (local, ray):
             client.app.state.services.scorer.cascade = NARROW
             client.app.state.services.index.refresh(force=True)
