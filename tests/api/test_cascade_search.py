@@ -161,10 +161,15 @@ def test_a_ranking_that_runs_out_of_candidates_is_refused(app_client, cascades, 
         return distances, seconds
 
     monkeypatch.setattr(services.scorer, "score", score_then_delete)
+    # the removed rows are still in the database: the app's refresh loop (every index_refresh_s) would read them
+    # back between scoring and ranking, so the index is not polled until the request is answered
+    index = services.index
+    monkeypatch.setattr(index, "refresh", lambda force=False: index.snapshot())
     try:
         response = client.post("/v1/search", files={"file": ("q.off", mesh_bytes("sphere", 2))}, data={"top_k": "5"})
         assert response.status_code == 503, response.text
         assert "search again" in response.json()["detail"]
     finally:
+        monkeypatch.undo()
         services.index.refresh(force=True)  # the rows are still in the database: read them back
     assert services.index.snapshot().size == 6 * (PER_MESH + 1)
