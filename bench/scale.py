@@ -19,10 +19,16 @@ first run builds them, about an hour of CPU on 2 cores for 1M). For each library
   labels, thumbnail flags, bag-of-features histograms; a distinct name per row, the labels shared as
   `ShapeIndex` keeps them), by column in ``index_bytes_by_column``.
 
+``--synthetic`` replaces the library by random unit-atom dictionaries (`bench.scale_ray.synthetic_library`) and
+reports timing and memory only: the kernels do the same work whatever the atoms' values, but random atoms are far
+easier to separate, so recall on them would mean nothing and is not measured. It is what a size whose realistic
+library is too long to build on the machine at hand can report (1M: ~2.5 h of CPU cold on 2 cores).
+
     python -m bench.scale --shapes 100000 1000000 --json     # one JSON line per size
     python -m bench.scale --shapes 100000 --study 128 256 512 1024   # needed C per coarse sample size
     python -m bench.scale_library 1000000                      # only build the cache
     python -m bench.scale --shapes 100000 --ray --json         # instead: 1 vs 2 Ray shard actors (bench.scale_ray)
+    python -m bench.scale --shapes 1000000 --synthetic --json  # timing and memory only, no library to build
 """
 
 from __future__ import annotations
@@ -39,7 +45,15 @@ import time
 import numba
 import numpy as np
 
-from bench.scale_library import Query, build_library, library, load_base, timing_queries, truth_folder
+from bench.scale_library import (
+    Query,
+    build_library,
+    build_timing_queries,
+    library,
+    load_base,
+    timing_queries,
+    truth_folder,
+)
 from bench.search import machine
 from sparseshape import score_many
 from sparseshape.cascade import CascadeParams, QuerySample, coarse_scores, coarse_to_fine, sample_query
@@ -86,17 +100,16 @@ def exhaustive_top(dictionaries: np.ndarray, query: Query, k: int) -> tuple[np.n
     return p[best], d[best]
 
 
-def index_bytes(dictionaries: np.ndarray, sources: np.ndarray) -> dict:
+def index_bytes(dictionaries: np.ndarray, row_labels: list[str]) -> dict:
     """Bytes of the `IndexSnapshot` the API would hold for this library, by column: the arrays' buffers plus,
     for the object columns, each distinct str once (a name per row; the labels shared, as `ShapeIndex` keeps
     them), counted by ``sys.getsizeof`` rounded up to pymalloc's 8-byte blocks."""
     from app.store.index import IndexSnapshot, _objects, _shared
     from sparseshape.bof import N_WORDS
 
-    labels_of = load_base().labels
     S = dictionaries.shape[0]
     ids = np.arange(1, S + 1, dtype=np.int64)
-    labels = _objects(_shared([(labels_of[s] + " ")[:-1] for s in sources.tolist()]))  # a new str per row read
+    labels = _objects(_shared([(label + " ")[:-1] for label in row_labels]))  # a new str per row read
     names = _objects([f"shape-{i:07d}.off" for i in ids.tolist()])
     bof = np.full((S, N_WORDS), np.nan, dtype=np.float32)
     snapshot = IndexSnapshot(ids, dictionaries, labels, names, np.zeros(S, dtype=bool), bof)
@@ -247,6 +260,26 @@ def study(dictionaries: np.ndarray, queries: list[Query], samples: list[int]) ->
     return out
 
 
+def synthetic_row(S: int, params: CascadeParams, repeats: int, exhaustive_slice: int, info: dict,
+                  started: float) -> dict:
+    """Timing and memory on ``S`` random unit-atom dictionaries (`bench.scale_ray.synthetic_library`), for a
+    size whose realistic library is too long to build here. The kernels' work depends on S, the descriptors, the
+    sample and C, not on the values, so the seconds and bytes stand; recall does not, and is not measured."""
+    from bench.scale_ray import synthetic_library
+
+    dictionaries = synthetic_library(S)
+    row = {"shapes": S, "synthetic": True, "cascade": dataclasses.asdict(params),
+           "rule_candidates_top10": params.candidates(10, S)}
+    row.update(timing_rows(dictionaries, params, repeats, exhaustive_slice))
+    row.update(index_bytes(dictionaries, [f"class-{i % 20:02d}" for i in range(S)]))  # 20 classes, as watertight07
+    row["max_rss_bytes"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    info["load_1min_end"] = os.getloadavg()[0]
+    info["numba_threads"] = numba.get_num_threads()
+    row["machine"] = info
+    row["wall_s"] = round(time.perf_counter() - started, 1)
+    return row
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--shapes", type=int, nargs="+", default=[100_000, 1_000_000])
@@ -267,13 +300,16 @@ def main() -> None:
                         help="instead: sharded scoring on a local Ray (bench.scale_ray; pip install '.[ray]')")
     parser.add_argument("--shards", type=int, nargs="+", default=[1, 2], help="shard actors to compare (--ray)")
     parser.add_argument("--synthetic", action="store_true",
-                        help="--ray: random unit-atom dictionaries, not the cached library (timing and identity only)")
+                        help="random unit-atom dictionaries, not the cached library: timing and memory only, no "
+                             "recall (with --ray: timing and identity)")
     args = parser.parse_args()
     overrides = {k: v for k, v in (("sample", args.sample), ("min_candidates", args.min_candidates),
                                    ("per_result", args.per_result), ("share", args.share)) if v is not None}
     params = dataclasses.replace(CascadeParams(), **overrides)
-    if not (args.ray and args.synthetic):
+    if not args.synthetic:
         build_library(max(args.shapes))
+    elif not args.ray:
+        build_timing_queries()
     counts = args.recall_queries or [200 if s <= 200_000 else 40 for s in args.shapes]
     if len(counts) == 1:
         counts = counts * len(args.shapes)
@@ -289,6 +325,10 @@ def main() -> None:
             row["wall_s"] = round(time.perf_counter() - started, 1)
             print(json.dumps(row), flush=True)
             continue
+        if args.synthetic:
+            print(json.dumps(synthetic_row(S, params, args.repeats, args.exhaustive_slice, info, started)),
+                  flush=True)
+            continue
         dictionaries, sources = library(S)
         queries = recall_queries(count)
         if args.study is not None:
@@ -300,7 +340,8 @@ def main() -> None:
         if not args.skip_timing:
             row.update(timing_rows(dictionaries, params, args.repeats, args.exhaustive_slice))
         row.update(safety_rows(dictionaries, queries, params))
-        row.update(index_bytes(dictionaries, sources))
+        labels_of = load_base().labels
+        row.update(index_bytes(dictionaries, [labels_of[s] for s in sources.tolist()]))
         row["max_rss_bytes"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
         info["load_1min_end"] = os.getloadavg()[0]
         info["numba_threads"] = numba.get_num_threads()

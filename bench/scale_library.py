@@ -293,22 +293,40 @@ def _timing_query(spec: int) -> Path:
 
 
 def _pool(processes: int):
-    return multiprocessing.get_context("spawn").Pool(processes, initializer=_init_child)
+    # A spawned child imports this module, hence numba, before its initializer pins the thread variables; numba
+    # then refuses to compile (a cold cache) under a NUMBA_NUM_THREADS that changed after its pool started. The
+    # children get the pinned value from the start, in their inherited environment.
+    before = os.environ.get("NUMBA_NUM_THREADS")
+    os.environ["NUMBA_NUM_THREADS"] = "1"
+    try:
+        return multiprocessing.get_context("spawn").Pool(processes, initializer=_init_child)
+    finally:
+        if before is None:
+            del os.environ["NUMBA_NUM_THREADS"]
+        else:
+            os.environ["NUMBA_NUM_THREADS"] = before
 
 
 def build_base(processes: int = 2) -> None:
     """Describe every mesh's base sets and queries, and the timing queries (cached; ~25 CPU-minutes cold)."""
     n = len(sources())
     todo = [i for i in range(n) if not (_folder("base") / f"{i:04d}.npz").is_file()]
-    timing = [i for i in range(len(TIMING_QUERIES)) if not (_folder("timing") / f"{i}.npz").is_file()]
-    if not todo and not timing:
+    build_timing_queries(processes)
+    if not todo:
         return
-    with _pool(processes) as pool:
-        # the biggest first: the sumner meshes and the 24k-vertex timing queries
-        for _ in pool.imap_unordered(_timing_query, timing):
-            pass
+    with _pool(processes) as pool:  # the biggest first: the sumner meshes
         for _ in pool.imap_unordered(_describe_source, sorted(todo, reverse=True)):
             pass
+
+
+def build_timing_queries(processes: int = 2) -> None:
+    """Only the 15k-descriptor timing queries (cached; a few minutes cold), which ``bench.scale --synthetic``
+    needs without the library."""
+    timing = [i for i in range(len(TIMING_QUERIES)) if not (_folder("timing") / f"{i}.npz").is_file()]
+    if timing:
+        with _pool(processes) as pool:
+            for _ in pool.imap_unordered(_timing_query, timing):
+                pass
 
 
 @dataclass(frozen=True)

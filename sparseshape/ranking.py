@@ -24,6 +24,7 @@ which descriptors or distances a caller passes decides nothing else.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,6 +46,10 @@ class Ranking:
     fusion : float in [0, 1]
         Weight of a global descriptor's distances (HKS bag-of-features) in a fusion with ours, each row
         standardised over the candidates first (`fuse`); 0: ours alone.
+    dna_fusion : float in [0, 1]
+        Weight of Shape-DNA distances (Weyl-normalised eigenvalues) in the same fusion, ours weighing
+        ``1 - fusion - dna_fusion``. Measured by the evaluation only: the service stores no eigenvalues, and no
+        preset sets it.
     trim : float in (0, 1]
         Share of a query's descriptors averaged for a query with a boundary: those reconstructed best.
     csls_k : int
@@ -62,6 +67,7 @@ class Ranking:
     csls_k: int = 10
     fusion: float = 0.0
     symmetric: bool = False
+    dna_fusion: float = 0.0
 
     def __post_init__(self) -> None:
         if self.calibration not in CALIBRATIONS:
@@ -72,6 +78,8 @@ class Ranking:
             raise ValueError(f"trim must be in (0, 1]; got {self.trim}")
         if not 0 <= self.fusion <= 1:
             raise ValueError(f"fusion must be in [0, 1]; got {self.fusion}")
+        if not 0 <= self.dna_fusion <= 1 - self.fusion:
+            raise ValueError(f"dna_fusion must be in [0, 1 - fusion]; got {self.dna_fusion}")
         if self.csls_k < 1:
             raise ValueError(f"csls_k must be >= 1; got {self.csls_k}")
 
@@ -81,7 +89,7 @@ class Ranking:
 
     def fuses(self, has_boundary: bool) -> bool:
         """Whether a query with (or without) a boundary is ranked by a fusion with the global descriptor."""
-        return self.fusion > 0 and (self.scope == "all" or not has_boundary)
+        return (self.fusion > 0 or self.dna_fusion > 0) and (self.scope == "all" or not has_boundary)
 
     def trims(self, has_boundary: bool) -> bool:
         return has_boundary and self.trim < 1
@@ -157,10 +165,21 @@ def standardised(distances: np.ndarray, exclude: int | None = None) -> np.ndarra
     return (values - values[mask].mean()) / (spread if spread > 0 else 1.0) if mask.any() else values.copy()
 
 
-def fuse(ours: np.ndarray, other: np.ndarray, weight: float, exclude: int | None = None) -> np.ndarray:
+def fuse(
+    ours: np.ndarray,
+    other: np.ndarray,
+    weight: float,
+    exclude: int | None = None,
+    also: Sequence[tuple[np.ndarray, float]] = (),
+) -> np.ndarray:
     """``(1 - weight) * standardised(ours) + weight * standardised(other)``: a late fusion of two distances whose
-    scales have nothing in common."""
-    return (1 - weight) * standardised(ours, exclude) + weight * standardised(other, exclude)
+    scales have nothing in common. Each ``(distances, weight)`` of ``also`` joins it the same way, its weight
+    taken from ours."""
+    fused = weight * standardised(other, exclude)
+    for distances, extra in also:
+        fused += extra * standardised(distances, exclude)
+        weight += extra
+    return (1 - weight) * standardised(ours, exclude) + fused
 
 
 # The ranking of each preset of `sparseshape.pipeline.PRESETS` (keyed by `Params.preset`). "robust" fuses complete

@@ -420,14 +420,15 @@ def _complete_queries(
     ours = symmetrised(complete) if run.ranking.symmetric else complete
     if run.ranking.calibrates(has_boundary=False):
         ours = np.stack([_calibrated(row, complete, i, run.ranking) for i, row in enumerate(complete)])
+    dna = baselines.shape_dna_distances(db_dna, db_dna)
     if shipped_bof is not None:
         fused_with = baselines.l1_distances(shipped_bof, shipped_bof)
-        ours = np.stack([fuse(row, fused_with[i], run.ranking.fusion, exclude=i) for i, row in enumerate(ours)])
-    distances = {
-        "ours": ours,
-        "hks_bof": baselines.l1_distances(db_bof, db_bof),
-        "shape_dna": baselines.shape_dna_distances(db_dna, db_dna),
-    }
+        weight, dna_weight = run.ranking.fusion, run.ranking.dna_fusion
+        ours = np.stack([
+            fuse(row, fused_with[i], weight, i, also=[(dna[i], dna_weight)] if dna_weight > 0 else [])
+            for i, row in enumerate(ours)
+        ])
+    distances = {"ours": ours, "hks_bof": baselines.l1_distances(db_bof, db_bof), "shape_dna": dna}
     outcomes = {}
     for method, matrix in distances.items():
         rankings = metrics.rank_labels(matrix, labels, np.eye(len(labels), dtype=bool))

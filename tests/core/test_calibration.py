@@ -72,6 +72,19 @@ def test_fusion_standardises_each_distance_before_weighting():
         Ranking(fusion=1.5)
 
 
+def test_a_third_distance_joins_the_fusion_with_its_weight_taken_from_ours():
+    ours = np.array([0.010, 0.020, 0.030, 5.0])
+    other = np.array([30.0, 10.0, 20.0, 0.0])
+    dna = np.array([0.5, 0.9, 0.1, 0.0])
+    z = [(x[:3] - x[:3].mean()) / x[:3].std() for x in (ours, other, dna)]
+    fused = fuse(ours, other, 0.25, exclude=3, also=[(dna, 0.25)])
+    np.testing.assert_allclose(fused[:3], 0.5 * z[0] + 0.25 * z[1] + 0.25 * z[2])
+    assert np.argmin(fuse(ours, other, 0.0, exclude=3, also=[(dna, 1.0)])[:3]) == 2
+    assert Ranking(dna_fusion=0.3).fuses(has_boundary=False) and not Ranking(dna_fusion=0.3).fuses(True)
+    with pytest.raises(ValueError):
+        Ranking(fusion=0.6, dna_fusion=0.5)
+
+
 def test_symmetrised_averages_both_directions_and_demotes_a_hub():
     # shape 2 is a hub: its dictionary explains every shape's descriptors well (column 2 small), but no other
     # dictionary explains its own varied descriptors (row 2 large)
