@@ -45,7 +45,7 @@ def one_case(size: int, budget: int, mode: str, mesh_kind: str) -> dict[str, flo
     from app.settings import Settings
     from sparseshape import describe, load_mesh
     from sparseshape.budget import apply_vertex_budget
-    from workers.describe import bag_of_features_or_none, render_thumbnail_or_none, warm_up
+    from workers.describe import global_features_or_none, render_thumbnail_or_none, warm_up
 
     params = Settings().params()
     warm_up(params)
@@ -63,7 +63,7 @@ def one_case(size: int, budget: int, mode: str, mesh_kind: str) -> dict[str, flo
         uploaded, kept = mesh.n_vertices, budgeted.mesh.n_vertices
         del mesh
         description = describe(budgeted.mesh, params)
-        bag_of_features_or_none(budgeted.mesh, description, params)
+        global_features_or_none(budgeted.mesh, description, params)
         render_thumbnail_or_none(budgeted.mesh.vertices, budgeted.mesh.faces)
     return {
         "uploaded": uploaded,

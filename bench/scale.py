@@ -16,7 +16,7 @@ first run builds them, about an hour of CPU on 2 cores for 1M). For each library
   of queries whose top-3 (ids in order) is the exhaustive one. ``needed_candidates`` is, per query, the coarse
   rank that C must reach for the whole exhaustive top-10 to be candidates (the margin of the rule for C);
 * **memory**: ``index_bytes``, the in-memory index (`app.store.index.IndexSnapshot`: dictionaries, ids, names,
-  labels, thumbnail flags, bag-of-features histograms; a distinct name per row, the labels shared as
+  labels, thumbnail flags, bag-of-features histograms, Shape-DNA; a distinct name per row, the labels shared as
   `ShapeIndex` keeps them), by column in ``index_bytes_by_column``.
 
 ``--synthetic`` replaces the library by random unit-atom dictionaries (`bench.scale_ray.synthetic_library`) and
@@ -105,20 +105,22 @@ def index_bytes(dictionaries: np.ndarray, row_labels: list[str]) -> dict:
     for the object columns, each distinct str once (a name per row; the labels shared, as `ShapeIndex` keeps
     them), counted by ``sys.getsizeof`` rounded up to pymalloc's 8-byte blocks."""
     from app.store.index import IndexSnapshot, _objects, _shared
-    from sparseshape.bof import N_WORDS
+    from sparseshape.bof import N_SHAPE_DNA, N_WORDS
 
     S = dictionaries.shape[0]
     ids = np.arange(1, S + 1, dtype=np.int64)
     labels = _objects(_shared([(label + " ")[:-1] for label in row_labels]))  # a new str per row read
     names = _objects([f"shape-{i:07d}.off" for i in ids.tolist()])
     bof = np.full((S, N_WORDS), np.nan, dtype=np.float32)
-    snapshot = IndexSnapshot(ids, dictionaries, labels, names, np.zeros(S, dtype=bool), bof)
+    dna = np.full((S, N_SHAPE_DNA), np.nan, dtype=np.float32)
+    snapshot = IndexSnapshot(ids, dictionaries, labels, names, np.zeros(S, dtype=bool), bof, dna)
 
     def strings(column: np.ndarray) -> int:
         distinct = {id(v): v for v in column.tolist() if v is not None}
         return column.nbytes + sum(-(-sys.getsizeof(v) // 8) * 8 for v in distinct.values())
 
-    parts = {name: int(getattr(snapshot, name).nbytes) for name in ("ids", "dictionaries", "thumbnails", "bof")}
+    parts = {name: int(getattr(snapshot, name).nbytes)
+             for name in ("ids", "dictionaries", "thumbnails", "bof", "shape_dna")}
     parts["labels"] = strings(snapshot.labels)
     parts["names"] = strings(snapshot.names)
     return {"index_bytes": sum(parts.values()), "index_bytes_by_column": parts}

@@ -1,12 +1,14 @@
-"""A global shape descriptor for complete queries: the HKS bag-of-features of the paper's §5.2 baseline.
+"""Global shape descriptors for complete queries: the HKS bag-of-features of the paper's §5.2 baseline, and
+Shape-DNA (Reuter et al. 2006), both from one eigen solve.
 
-A complete query (no boundary) is ranked by a late fusion of eq. 9 with this descriptor's L1 distances
-(`sparseshape.ranking.fuse`, docs/method.md "Complete queries: fused with a global descriptor"). The definitions
-are those of `sparseshape.evaluation.baselines` (which the evaluation cache keys on, so it is left as it is): HKS
-at `HKS_TIMES` on the unit-area spectrum without the constant eigenpair, rows unit-normalised, and the soft-
-assignment histogram of Ovsjanikov et al. 2011. The vocabulary is fixed, learned from procedural shapes generated
-here (`write_vocabulary`, ``python -m sparseshape.bof --write``), never from a library: a histogram means the same
-whatever was uploaded before it, in any order.
+A complete query (no boundary) is ranked by a late fusion of eq. 9 with these descriptors' distances
+(`sparseshape.ranking.fuse`, docs/method.md "Complete queries: fused with global descriptors"). The definitions
+are the evaluation's baselines' (`sparseshape.evaluation.baselines` imports them from here): HKS at `HKS_TIMES`
+on the unit-area spectrum without the constant eigenpair, rows unit-normalised, the soft-assignment histogram of
+Ovsjanikov et al. 2011, and the first `N_SHAPE_DNA` non-zero unit-area eigenvalues compared after Weyl
+normalisation. The vocabulary is fixed, learned from procedural shapes generated here (`write_vocabulary`,
+``python -m sparseshape.bof --write``), never from a library: a histogram means the same whatever was uploaded
+before it, in any order.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from sparseshape.spectrum import eigenpairs, laplacian
 HKS_TIMES = 0.006 * 2.0 ** np.arange(6)
 N_EIGENPAIRS = 100
 N_WORDS = 64
+N_SHAPE_DNA = 30
 VOCABULARY_FILE = "hks_vocabulary.npz"
 VOCABULARY_SEED = 0
 
@@ -81,22 +84,75 @@ def hks_signature(eigenvalues: np.ndarray, eigenvectors: np.ndarray, area: float
     return unit_rows(hks(values[1:] * area, vectors[:, 1:] * np.sqrt(area), HKS_TIMES))
 
 
+@dataclass(frozen=True, eq=False)
+class GlobalFeatures:
+    """What a complete shape is fused with, from one eigen solve of its largest connected piece.
+
+    Attributes
+    ----------
+    histogram : ndarray of shape (N_WORDS,), float32
+        The HKS bag-of-features under the shipped vocabulary.
+    shape_dna : ndarray of shape (N_SHAPE_DNA,), float32
+        The first non-zero eigenvalues of the unit-area piece (`shape_dna`).
+    """
+
+    histogram: np.ndarray
+    shape_dna: np.ndarray
+
+
+def shape_dna(eigenvalues: np.ndarray, area: float) -> np.ndarray:
+    """The first `N_SHAPE_DNA` non-zero eigenvalues on the unit-area mesh, float64: ``eigenvalues`` ascending, the
+    constant eigenpair's first, of the mesh as it is (they scale as 1/area)."""
+    values = np.asarray(eigenvalues, dtype=np.float64)
+    if values.ndim != 1 or values.size < N_SHAPE_DNA + 1:
+        raise ValueError(f"need at least {N_SHAPE_DNA + 1} eigenvalues; got shape {values.shape}")
+    return values[1 : N_SHAPE_DNA + 1] * area
+
+
+def shape_dna_distances(queries: np.ndarray, database: np.ndarray) -> np.ndarray:
+    """Distances between Shape-DNA vectors, (n_queries, n_database): Euclidean after Weyl normalisation.
+
+    Each unit-area eigenvalue ``lambda_i`` is divided by its Weyl-law asymptote ``4 pi i`` (on a unit-area
+    surface ``lambda_i ~ 4 pi i``; Reuter et al. 2006), so every eigenvalue weighs about equally instead of
+    the largest ones dominating the Euclidean distance.
+    """
+    queries = np.atleast_2d(np.asarray(queries, dtype=np.float64))
+    database = np.atleast_2d(np.asarray(database, dtype=np.float64))
+    if queries.shape[1] != database.shape[1]:
+        raise ValueError(f"Shape-DNA lengths differ: {queries.shape[1]} and {database.shape[1]}")
+    weyl = 4.0 * np.pi * np.arange(1, queries.shape[1] + 1)
+    a, b = queries / weyl, database / weyl
+    return np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2)
+
+
+def _largest_spectrum(mesh: Mesh, laplacian_kind: str) -> tuple[np.ndarray, np.ndarray, float]:
+    largest = split_pieces(mesh)[0].mesh  # stored shapes keep the largest component; a query does the same here
+    L, M = laplacian(largest.vertices, largest.faces, laplacian_kind)
+    values, vectors = eigenpairs(L, M, k=N_EIGENPAIRS + 1)
+    return values, vectors, float(M.diagonal().sum())
+
+
 def global_hks(mesh: Mesh, laplacian_kind: str = "robust") -> np.ndarray:
     """`hks_signature` of every vertex of ``mesh``'s largest connected piece, from its own eigen solve of
     ``N_EIGENPAIRS + 1`` eigenpairs (as `sparseshape.evaluation.baselines.spectral_features`).
 
     This is a second solve next to `sparseshape.pipeline.describe`'s, which does not return its eigenpairs.
     """
-    largest = split_pieces(mesh)[0].mesh  # stored shapes keep the largest component; a query does the same here
-    L, M = laplacian(largest.vertices, largest.faces, laplacian_kind)
-    values, vectors = eigenpairs(L, M, k=N_EIGENPAIRS + 1)
-    return hks_signature(values, vectors, float(M.diagonal().sum()))
+    return hks_signature(*_largest_spectrum(mesh, laplacian_kind))
+
+
+def global_descriptors(
+    mesh: Mesh, laplacian_kind: str = "robust", vocabulary: Vocabulary | None = None
+) -> GlobalFeatures:
+    """The mesh's bag-of-features histogram and Shape-DNA, from one eigen solve of its largest piece."""
+    values, vectors, area = _largest_spectrum(mesh, laplacian_kind)
+    histogram = bag_of_features(hks_signature(values, vectors, area), vocabulary or load_vocabulary())
+    return GlobalFeatures(histogram.astype(np.float32), shape_dna(values, area).astype(np.float32))
 
 
 def global_features(mesh: Mesh, laplacian_kind: str = "robust", vocabulary: Vocabulary | None = None) -> np.ndarray:
     """The mesh's bag-of-features histogram under the shipped vocabulary, float32 of shape (n_words,)."""
-    vocabulary = vocabulary or load_vocabulary()
-    return bag_of_features(global_hks(mesh, laplacian_kind), vocabulary).astype(np.float32)
+    return global_descriptors(mesh, laplacian_kind, vocabulary).histogram
 
 
 def bag_of_features(descriptors: np.ndarray, vocabulary: Vocabulary) -> np.ndarray:

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -46,10 +46,9 @@ class Ranking:
     fusion : float in [0, 1]
         Weight of a global descriptor's distances (HKS bag-of-features) in a fusion with ours, each row
         standardised over the candidates first (`fuse`); 0: ours alone.
-    dna_fusion : float in [0, 1]
-        Weight of Shape-DNA distances (Weyl-normalised eigenvalues) in the same fusion, ours weighing
-        ``1 - fusion - dna_fusion``. Measured by the evaluation only: the service stores no eigenvalues, and no
-        preset sets it.
+    dna_fusion : float in [0, 1 - fusion]
+        Weight of Shape-DNA distances (`sparseshape.bof.shape_dna_distances`) in the same fusion, ours weighing
+        ``1 - fusion - dna_fusion``.
     trim : float in (0, 1]
         Share of a query's descriptors averaged for a query with a boundary: those reconstructed best.
     csls_k : int
@@ -183,6 +182,15 @@ def fuse(
 
 
 # The ranking of each preset of `sparseshape.pipeline.PRESETS` (keyed by `Params.preset`). "robust" fuses complete
-# queries with the HKS bag-of-features (`sparseshape.bof`): issue 13 item 7, docs/method.md "Complete queries: fused
-# with a global descriptor".
-PRESET_RANKINGS: dict[str, Ranking] = {"paper": Ranking(), "robust": Ranking(fusion=0.5)}
+# queries with the HKS bag-of-features and Shape-DNA (`sparseshape.bof`), a third each: issue 13 item 7,
+# docs/method.md "Complete queries: fused with global descriptors".
+PRESET_RANKINGS: dict[str, Ranking] = {"paper": Ranking(), "robust": Ranking(fusion=1 / 3, dna_fusion=1 / 3)}
+
+
+def without_shape_dna(ranking: Ranking) -> Ranking:
+    """``ranking`` for candidates stored before Shape-DNA was: the bag-of-features keeps its share of the global
+    weight (a third each of 2/3 -> a half), which is the fusion the `robust` preset ranked by before."""
+    if ranking.dna_fusion == 0:
+        return ranking
+    rest = 1 - ranking.dna_fusion
+    return replace(ranking, fusion=ranking.fusion / rest, dna_fusion=0.0)

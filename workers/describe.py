@@ -17,6 +17,7 @@ from workers.context import JobContext, LeaseLost
 
 if TYPE_CHECKING:
     from sparseshape import Mesh, Params, ShapeDescription
+    from sparseshape.bof import GlobalFeatures
 
 log = logging.getLogger("sparseshape.worker")
 
@@ -44,7 +45,7 @@ def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
         raise RuntimeError("describe() returned no dictionary")
     dictionary = description.dictionary
     started = time.perf_counter()
-    bof = bag_of_features_or_none(mesh, description, params)
+    global_features = global_features_or_none(mesh, description, params)
     bof_s = time.perf_counter() - started
 
     descriptors_key = ctx.blobs.put_arrays(
@@ -58,7 +59,7 @@ def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
     thumbnail_key = ctx.blobs.put(thumbnail) if thumbnail else None
 
     results = _results(description, descriptors_key, mesh_key, thumbnail_key, budgeted.simplified_from_vertices)
-    if bof is not None:
+    if global_features is not None:
         results.timings["bof"] = round(bof_s, 4)
     if budgeted.simplified:
         results.timings["simplify"] = round(simplify_s, 4)
@@ -66,7 +67,9 @@ def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
     def write(session: Session) -> None:  # ctx.complete runs it in the transaction that marks the job done
         mark_ready(session, shape_id, results)
         ShapeRepository(session).put_dictionary(
-            shape_id, results.params_version, dictionary, results.training_error, bof=bof
+            shape_id, results.params_version, dictionary, results.training_error,
+            bof=None if global_features is None else global_features.histogram,
+            shape_dna=None if global_features is None else global_features.shape_dna,
         )
 
     try:
@@ -76,23 +79,23 @@ def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
         raise
 
 
-def bag_of_features_or_none(mesh: Mesh, description: ShapeDescription, params: Params) -> np.ndarray | None:
-    """The shape's HKS bag-of-features (`sparseshape.bof`) when its preset's ranking fuses complete queries and it
-    has no boundary (only such queries are fused); otherwise None, and it ranks by eq. 9 alone.
+def global_features_or_none(mesh: Mesh, description: ShapeDescription, params: Params) -> GlobalFeatures | None:
+    """The shape's HKS bag-of-features and Shape-DNA (`sparseshape.bof`) when its preset's ranking fuses complete
+    queries and it has no boundary (only such queries are fused); otherwise None, and it ranks by eq. 9 alone.
 
     A second eigen solve next to describe's (``describe`` does not return its eigenpairs). A spectrum that fails
-    here stores no histogram rather than failing a shape whose description succeeded.
+    here stores neither rather than failing a shape whose description succeeded.
     """
     from sparseshape import SpectrumError
-    from sparseshape.bof import global_features
+    from sparseshape.bof import global_descriptors
     from sparseshape.ranking import PRESET_RANKINGS
 
     if description.boundary_vertices_excluded or not PRESET_RANKINGS[params.preset].fuses(has_boundary=False):
         return None
     try:
-        return global_features(mesh, params.laplacian)
+        return global_descriptors(mesh, params.laplacian)
     except SpectrumError:
-        log.warning("no bag-of-features for this shape: its spectrum failed", exc_info=True)
+        log.warning("no global descriptors for this shape: its spectrum failed", exc_info=True)
         return None
 
 

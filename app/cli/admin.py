@@ -164,13 +164,14 @@ def reindex(
 ) -> None:
     """Queue describe jobs for shapes whose params_version differs from the target, and wait for them. Under a
     preset that fuses complete queries, also for complete shapes at the target stored without a bag-of-features
-    (described before it existed): until then a complete query is ranked by eq. 9 alone.
+    or a Shape-DNA (described before they existed): until then a complete query is ranked by eq. 9 alone, or
+    fused with the bag-of-features alone.
 
     Resumable: a rerun skips shapes already at the target and waits on jobs already queued. The workers
     describe with their own SPARSESHAPE_PRESET, which must be the target; the API serves only dictionaries of
     its own params version.
     """
-    from sqlalchemy import or_, select
+    from sqlalchemy import ColumnElement, or_, select
 
     from app.settings import _params
     from app.store.db import transaction
@@ -192,9 +193,13 @@ def reindex(
     if include_failed:
         statuses.append(ShapeStatus.FAILED)
     stale = or_(Shape.params_version.is_(None), Shape.params_version != target)
-    if PRESET_RANKINGS[preset or settings.preset].fuses(has_boundary=False):
-        no_bof = select(Dictionary.shape_id).where(Dictionary.params_version == target, Dictionary.bof.is_(None))
-        stale = or_(stale, (Shape.boundary_vertices_excluded == 0) & Shape.id.in_(no_bof))
+    ranking = PRESET_RANKINGS[preset or settings.preset]
+    if ranking.fuses(has_boundary=False):  # complete shapes stored without a global descriptor it fuses with
+        missing: ColumnElement[bool] = Dictionary.bof.is_(None)
+        if ranking.dna_fusion > 0:
+            missing = or_(missing, Dictionary.shape_dna.is_(None))
+        no_global = select(Dictionary.shape_id).where(Dictionary.params_version == target, missing)
+        stale = or_(stale, (Shape.boundary_vertices_excluded == 0) & Shape.id.in_(no_global))
     with transaction(writer) as session:
         ids = list(session.scalars(select(Shape.id).where(stale, Shape.status.in_(statuses)).order_by(Shape.id)))
         jobs, queued = [], 0

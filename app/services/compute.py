@@ -505,7 +505,7 @@ def describe_upload(data: bytes, fmt: str, params: Any, limits: Any = None) -> D
     query = describe_query(mesh, params)
     if budgeted.simplified:
         query.timings["simplify"] = simplify_s
-    bof = _query_bof(mesh, query, params)
+    global_features = _query_global_features(mesh, query, params)
     return DescribedQuery(
         descriptors=query.descriptors,
         kept_vertices=np.asarray(query.kept_vertices),
@@ -513,7 +513,8 @@ def describe_upload(data: bytes, fmt: str, params: Any, limits: Any = None) -> D
         faces=np.asarray(mesh.faces),
         info=QueryInfo.of_description(query, simplified_from_vertices=budgeted.simplified_from_vertices),
         describe_s=time.perf_counter() - started,
-        bof=bof,
+        bof=None if global_features is None else global_features.histogram,
+        shape_dna=None if global_features is None else global_features.shape_dna,
     )
 
 
@@ -529,19 +530,20 @@ def _within_budget(mesh: Any, limits: Any, keep: str, params: Any) -> tuple[Any,
     return budgeted, time.perf_counter() - started
 
 
-def _query_bof(mesh: Any, query: Any, params: Any) -> Any:
-    """The query's HKS bag-of-features when its preset fuses complete queries and it has no boundary, else None
-    (timed as ``query.timings["bof"]``; a second eigen solve, see `workers.describe.bag_of_features_or_none`)."""
+def _query_global_features(mesh: Any, query: Any, params: Any) -> Any:
+    """The query's HKS bag-of-features and Shape-DNA when its preset fuses complete queries and it has no
+    boundary, else None (timed as ``query.timings["bof"]``; a second eigen solve, see
+    `workers.describe.global_features_or_none`)."""
     from sparseshape import SpectrumError
-    from sparseshape.bof import global_features
+    from sparseshape.bof import global_descriptors
     from sparseshape.ranking import PRESET_RANKINGS
 
     if params is None or query.boundary_vertices_excluded or not PRESET_RANKINGS[params.preset].fuses(False):
         return None
     started = time.perf_counter()
     try:
-        bof = global_features(mesh, params.laplacian)
+        features = global_descriptors(mesh, params.laplacian)
     except SpectrumError:
         return None  # ranked by eq. 9 alone
     query.timings["bof"] = time.perf_counter() - started
-    return bof
+    return features

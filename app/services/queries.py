@@ -130,6 +130,7 @@ class DescribedQuery:
     faces : ndarray of shape (F, 3), integer
     bof : ndarray of shape (64,), float32, or None -- the HKS bag-of-features of a query without boundary, when the
     preset's ranking fuses (`sparseshape.bof`); None otherwise
+    shape_dna : ndarray of shape (30,), float32, or None -- its Shape-DNA, when ``bof`` is given
     """
 
     descriptors: np.ndarray
@@ -139,6 +140,7 @@ class DescribedQuery:
     info: QueryInfo
     describe_s: float = 0.0
     bof: np.ndarray | None = None
+    shape_dna: np.ndarray | None = None
 
     @property
     def nbytes(self) -> int:

@@ -22,8 +22,8 @@ from app.store.index import IndexSnapshot
 from app.store.models import ShapeStatus
 from app.store.repositories import ShapeRepository
 from sparseshape import similarity
-from sparseshape.bof import l1_distances
-from sparseshape.ranking import PRESET_RANKINGS, fuse
+from sparseshape.bof import l1_distances, shape_dna_distances
+from sparseshape.ranking import PRESET_RANKINGS, fuse, without_shape_dna
 
 EXPIRED = "the query expired; search again"
 EXPLAIN_TOP = "top"  # search_upload's explain: the best match
@@ -104,7 +104,7 @@ def search_upload(
         explained = _explain(services, described, explain, explain_dictionary)
     result = _rank(
         services, candidates, distances, described.describe_s, score_s, top_k, described.info, started,
-        query_bof=described.bof,
+        query_bof=described.bof, query_dna=described.shape_dna,
     )
     if explain == EXPLAIN_TOP and result.matches:  # the best match is known only now
         best = result.matches[0].shape_id
@@ -146,9 +146,10 @@ def search_similar(
     distances, score_s = _score(services, snapshot, candidates, descriptors, top_k + 1, label or None, complete)
     own = snapshot.position(shape_id)  # its stored histogram, also when another label leaves it out
     query_bof = snapshot.bof[own] if complete and own is not None else None
+    query_dna = snapshot.shape_dna[own] if complete and own is not None else None
     return _rank(
         services, candidates, distances, 0.0, score_s, top_k, info, started, exclude_id=shape_id,
-        query_bof=query_bof,
+        query_bof=query_bof, query_dna=query_dna,
     )
 
 
@@ -219,13 +220,16 @@ def _rank(
     started: float,
     exclude_id: int | None = None,
     query_bof: np.ndarray | None = None,
+    query_dna: np.ndarray | None = None,
 ) -> SearchResult:
     # a shape deleted while the query was computed must not come back (positions only: no copy of the index)
     eligible = np.isin(candidates.ids, services.index.snapshot().ids)
     if exclude_id is not None:
         eligible &= candidates.ids != exclude_id
     positions = np.flatnonzero(eligible)
-    scores, ranking, reason = _ranking_scores(services, candidates, distances, positions, query, query_bof)
+    scores, ranking, reason = _ranking_scores(
+        services, candidates, distances, positions, query, query_bof, query_dna
+    )
     order = positions[similarity.top_k(scores[positions], candidates.ids[positions], k)]
     if not np.isfinite(distances[order]).all():  # coarse-to-fine left too few candidates: shapes deleted meanwhile
         raise ServiceUnavailable("the library changed while the query was scored; search again")
@@ -263,11 +267,14 @@ def _ranking_scores(
     positions: np.ndarray,
     query: QueryInfo,
     query_bof: np.ndarray | None,
+    query_dna: np.ndarray | None = None,
 ) -> tuple[np.ndarray, str, str | None]:
     """What ``positions`` are ranked by: eq. 9 (``"raw"``), or for a complete query under a preset that fuses,
-    ``fuse(eq. 9, L1 bag-of-features distance, fusion)`` over the candidates with a finite distance, each row
-    standardised over them (``"fused"``; +inf elsewhere, as the scorer's non-candidates). The reason, when the
-    preset fuses but this query is ranked raw."""
+    ``fuse(eq. 9, L1 bag-of-features distance, fusion, also=[(Shape-DNA distance, dna_fusion)])`` over the
+    candidates with a finite distance, each row standardised over them (``"fused"``; +inf elsewhere, as the
+    scorer's non-candidates). Without a Shape-DNA for the query or some candidate (stored before it existed), the
+    bag-of-features keeps its share of the weight alone (`without_shape_dna`). The reason, when the preset fuses
+    but this query is ranked raw or without Shape-DNA."""
     ranking = PRESET_RANKINGS[services.params.preset]
     if ranking.fusion == 0:
         return distances, "raw", None
@@ -281,6 +288,16 @@ def _ranking_scores(
     histograms = candidates.bof[scored]
     if not np.isfinite(histograms).all():
         return distances, "raw", "some candidates were stored without a bag-of-features: run `sparseshape reindex`"
+    reason = None
+    also: list[tuple[np.ndarray, float]] = []
+    if ranking.dna_fusion > 0:
+        dnas = candidates.shape_dna[scored]
+        if query_dna is None or not np.isfinite(query_dna).all() or not np.isfinite(dnas).all():
+            ranking = without_shape_dna(ranking)
+            reason = ("some shapes were stored without Shape-DNA: fused with the bag-of-features alone; run "
+                      "`sparseshape reindex`")
+        else:
+            also = [(shape_dna_distances(query_dna, dnas)[0], ranking.dna_fusion)]
     scores = np.full(distances.shape, np.inf)
-    scores[scored] = fuse(distances[scored], l1_distances(query_bof, histograms), ranking.fusion)
-    return scores, "fused", None
+    scores[scored] = fuse(distances[scored], l1_distances(query_bof, histograms), ranking.fusion, also=also)
+    return scores, "fused", reason

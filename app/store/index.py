@@ -19,7 +19,7 @@ from sqlalchemy import Engine, Select, func, select
 from sqlalchemy.orm import Session
 
 from app.store.models import Dictionary, Shape, ShapeStatus
-from sparseshape.bof import N_WORDS
+from sparseshape.bof import N_SHAPE_DNA, N_WORDS
 
 
 @dataclass(frozen=True)
@@ -30,6 +30,7 @@ class IndexSnapshot:
     names: np.ndarray  # (S,) object
     thumbnails: np.ndarray  # (S,) bool: a thumbnail blob exists
     bof: np.ndarray  # (S, N_WORDS) float32: bag-of-features histograms (sparseshape.bof), NaN rows where none
+    shape_dna: np.ndarray  # (S, N_SHAPE_DNA) float32: Shape-DNA (sparseshape.bof), NaN rows where none
 
     @property
     def size(self) -> int:
@@ -55,6 +56,7 @@ class IndexSnapshot:
             self.names[mask],
             self.thumbnails[mask],
             self.bof[mask],
+            self.shape_dna[mask],
         )
 
     def position(self, shape_id: int) -> int | None:
@@ -70,6 +72,7 @@ def empty_snapshot(n_times: int = 10, n_atoms: int = 12) -> IndexSnapshot:
         np.zeros(0, dtype=object),
         np.zeros(0, dtype=bool),
         np.zeros((0, N_WORDS), dtype=np.float32),
+        np.zeros((0, N_SHAPE_DNA), dtype=np.float32),
     )
 
 
@@ -137,7 +140,7 @@ class ShapeIndex:
         # rows touched since the watermark (>=, and a small overlap: equal timestamps from another writer)
         query = self._searchable(
             Shape.id, Shape.name, Shape.label, Shape.thumbnail_key, Dictionary.data, Dictionary.n_times,
-            Dictionary.n_atoms, Dictionary.bof,
+            Dictionary.n_atoms, Dictionary.bof, Dictionary.shape_dna,
         ).order_by(Shape.id)
         if self._watermark is not None and snap.size:
             query = query.where(Shape.updated_at >= self._watermark - timedelta(seconds=1))
@@ -163,7 +166,8 @@ class ShapeIndex:
         labels = _objects(_shared([r.label for r in fresh]))
         names = _objects([r.name for r in fresh])
         thumbnails = np.array([bool(r.thumbnail_key) for r in fresh], dtype=bool)
-        bofs = _bofs(fresh)
+        bofs = _vectors(fresh, "bof", N_WORDS)
+        dnas = _vectors(fresh, "shape_dna", N_SHAPE_DNA)
         added = ~np.isin(new_ids, snap.ids)
         if (keep | reread).all() and (snap.size == 0 or not added.any() or new_ids[added][0] > snap.ids[-1]):
             # the usual case: nothing gone and new shapes above every held id (they become ready in id order):
@@ -171,7 +175,8 @@ class ShapeIndex:
             at = np.searchsorted(snap.ids, new_ids[~added])
             columns = []
             for old, new in ((snap.ids, new_ids), (snap.dictionaries, new_dicts), (snap.labels, labels),
-                             (snap.names, names), (snap.thumbnails, thumbnails), (snap.bof, bofs)):
+                             (snap.names, names), (snap.thumbnails, thumbnails), (snap.bof, bofs),
+                             (snap.shape_dna, dnas)):
                 if not old.size:  # the first load: no copy at all
                     columns.append(new)
                     continue
@@ -189,6 +194,7 @@ class ShapeIndex:
                 np.concatenate([snap.names[keep], names])[order],
                 np.concatenate([snap.thumbnails[keep], thumbnails])[order],
                 np.concatenate([snap.bof[keep], bofs])[order],
+                np.concatenate([snap.shape_dna[keep], dnas])[order],
             )
         self._count, self._watermark = count, newest
 
@@ -212,12 +218,14 @@ def _dictionaries(rows: Sequence[Any], shape: tuple[int, ...]) -> np.ndarray:
     return np.stack([np.frombuffer(r.data, dtype=np.float32).reshape(r.n_times, r.n_atoms) for r in rows])
 
 
-def _bofs(rows: Sequence[Any]) -> np.ndarray:
-    """(len(rows), N_WORDS) float32 histograms; a NaN row for a dictionary stored without one."""
-    out = np.full((len(rows), N_WORDS), np.nan, dtype=np.float32)
+def _vectors(rows: Sequence[Any], column: str, length: int) -> np.ndarray:
+    """(len(rows), length) float32 from each row's ``column`` blob (a global descriptor, `sparseshape.bof`); a
+    NaN row for a dictionary stored without one."""
+    out = np.full((len(rows), length), np.nan, dtype=np.float32)
     for i, r in enumerate(rows):
-        if r.bof is not None and len(r.bof) == 4 * N_WORDS:
-            out[i] = np.frombuffer(r.bof, dtype=np.float32)
+        blob = getattr(r, column)
+        if blob is not None and len(blob) == 4 * length:
+            out[i] = np.frombuffer(blob, dtype=np.float32)
     return out
 
 

@@ -120,6 +120,9 @@ class Dictionary(Base):
     # float32 (64,): the HKS bag-of-features of a shape without boundary (sparseshape.bof); NULL for a shape with
     # a boundary and for shapes described before the column (`sparseshape reindex` fills it)
     bof: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
+    # float32 (30,): its Shape-DNA (sparseshape.bof.shape_dna), beside the histogram; NULL as ``bof`` is, and for
+    # shapes described before the column
+    shape_dna: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
     created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
 
 

@@ -114,10 +114,10 @@ class ShapeRepository:
 
     def put_dictionary(
         self, shape_id: int, params_version: str, dictionary: np.ndarray, training_error: float | None,
-        bof: np.ndarray | None = None,
+        bof: np.ndarray | None = None, shape_dna: np.ndarray | None = None,
     ) -> None:
-        """Replace the shape's dictionary for this params version (idempotent on re-run); ``bof`` is the shape's
-        bag-of-features histogram (`sparseshape.bof`), None for a shape with a boundary."""
+        """Replace the shape's dictionary for this params version (idempotent on re-run); ``bof`` and
+        ``shape_dna`` are the shape's global descriptors (`sparseshape.bof`), None for a shape with a boundary."""
         array = np.ascontiguousarray(dictionary, dtype=np.float32)
         self.session.execute(
             delete(Dictionary).where(
@@ -132,7 +132,8 @@ class ShapeRepository:
                 n_times=int(array.shape[0]),
                 n_atoms=int(array.shape[1]),
                 training_error=training_error,
-                bof=None if bof is None else np.ascontiguousarray(bof, dtype=np.float32).tobytes(),
+                bof=_float32_bytes(bof),
+                shape_dna=_float32_bytes(shape_dna),
             )
         )
         self.session.flush()
@@ -140,3 +141,7 @@ class ShapeRepository:
 
 def dictionary_array(row: Dictionary) -> np.ndarray:
     return np.frombuffer(row.data, dtype=np.float32).reshape(row.n_times, row.n_atoms)
+
+
+def _float32_bytes(array: np.ndarray | None) -> bytes | None:
+    return None if array is None else np.ascontiguousarray(array, dtype=np.float32).tobytes()

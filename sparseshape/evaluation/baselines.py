@@ -16,16 +16,17 @@ import numpy as np
 from sparseshape.bof import (
     HKS_TIMES,
     N_EIGENPAIRS,
+    N_SHAPE_DNA,
     N_WORDS,
     Vocabulary,
     bag_of_features,
     hks_signature,
     learn_vocabulary,
+    shape_dna,
+    shape_dna_distances,
 )
 from sparseshape.mesh import Mesh
 from sparseshape.spectrum import eigenpairs, laplacian
-
-N_SHAPE_DNA = 30
 
 __all__ = [
     "HKS_TIMES",
@@ -70,33 +71,7 @@ def spectral_features(mesh: Mesh, laplacian_kind: str = "robust") -> SpectralFea
     values, vectors = eigenpairs(L, M, k=N_EIGENPAIRS + 1)
     area = float(M.diagonal().sum())
     signature = hks_signature(values, vectors, area)
-    shape_dna = values[1 : N_SHAPE_DNA + 1] * area  # unit-area eigenvalues, the constant one dropped
-    return SpectralFeatures(hks=signature.astype(np.float32), shape_dna=shape_dna)
-
-
-def shape_dna_distances(queries: np.ndarray, database: np.ndarray) -> np.ndarray:
-    """Distances between Shape-DNA vectors: Euclidean after Weyl normalisation.
-
-    Each unit-area eigenvalue ``lambda_i`` is divided by its Weyl-law asymptote ``4 pi i`` (on a unit-area
-    surface ``lambda_i ~ 4 pi i``; Reuter et al. 2006), so every eigenvalue weighs about equally instead of
-    the largest ones dominating the Euclidean distance.
-
-    Parameters
-    ----------
-    queries : ndarray of shape (n_queries, k)
-    database : ndarray of shape (n_database, k)
-
-    Returns
-    -------
-    ndarray of shape (n_queries, n_database)
-    """
-    queries = np.atleast_2d(np.asarray(queries, dtype=np.float64))
-    database = np.atleast_2d(np.asarray(database, dtype=np.float64))
-    if queries.shape[1] != database.shape[1]:
-        raise ValueError(f"Shape-DNA lengths differ: {queries.shape[1]} and {database.shape[1]}")
-    weyl = 4.0 * np.pi * np.arange(1, queries.shape[1] + 1)
-    a, b = queries / weyl, database / weyl
-    return np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2)
+    return SpectralFeatures(hks=signature.astype(np.float32), shape_dna=shape_dna(values, area))
 
 
 def l1_distances(queries: np.ndarray, database: np.ndarray) -> np.ndarray:

@@ -1,8 +1,10 @@
-"""Complete queries are ranked by eq. 9 fused with the HKS bag-of-features; partial queries, and libraries with shapes
-stored before the histogram existed, by eq. 9 alone. Through real HTTP (a live uvicorn and a worker), on SQLite.
+"""Complete queries are ranked by eq. 9 fused with the HKS bag-of-features and Shape-DNA; partial queries, and
+libraries with shapes stored before the histogram existed, by eq. 9 alone; shapes stored before Shape-DNA existed,
+by eq. 9 fused with the histogram alone. Through real HTTP (a live uvicorn and a worker), on SQLite.
 
-The expected order is recomputed here from what the service stored: each shape's histogram (``dictionaries.bof``),
-the query's own (the same function on the same cleaned mesh), and the eq. 9 distances the response reports.
+The expected order is recomputed here from what the service stored: each shape's histogram and Shape-DNA
+(``dictionaries.bof``, ``dictionaries.shape_dna``), the query's own (the same function on the same cleaned mesh),
+and the eq. 9 distances the response reports.
 """
 
 import time
@@ -12,8 +14,8 @@ import sqlalchemy as sa
 
 from app.store.models import utcnow
 from sparseshape import load_mesh
-from sparseshape.bof import global_features, l1_distances
-from sparseshape.ranking import fuse
+from sparseshape.bof import N_SHAPE_DNA, global_descriptors, l1_distances, shape_dna_distances
+from sparseshape.ranking import PRESET_RANKINGS, fuse
 from tests.conftest import SHAPE_CLASSES, mesh_bytes, procedural_mesh
 
 
@@ -25,10 +27,10 @@ def _with_a_hole(kind: str, variant: int) -> bytes:
     return exported.encode() if isinstance(exported, str) else exported
 
 
-def _stored_histograms(engine: sa.Engine) -> dict[int, np.ndarray | None]:
+def _stored(engine: sa.Engine, column: str) -> dict[int, np.ndarray | None]:
     with engine.connect() as connection:
-        rows = connection.execute(sa.text("SELECT shape_id, bof FROM dictionaries")).all()
-    return {int(r.shape_id): None if r.bof is None else np.frombuffer(r.bof, dtype=np.float32) for r in rows}
+        rows = connection.execute(sa.text(f"SELECT shape_id, {column} AS v FROM dictionaries")).all()
+    return {int(r.shape_id): None if r.v is None else np.frombuffer(r.v, dtype=np.float32) for r in rows}
 
 
 def test_complete_queries_are_fused_and_partial_ones_raw(make_settings, live_service):
@@ -42,16 +44,21 @@ def test_complete_queries_are_fused_and_partial_ones_raw(make_settings, live_ser
             ids.append(response.json()["id"])
     service.wait_status(ids, "ready", timeout=180)
     engine = sa.create_engine(settings.resolved_database_url)
-    stored = _stored_histograms(engine)
+    stored, dnas = _stored(engine, "bof"), _stored(engine, "shape_dna")
     assert all(stored[i] is not None and stored[i].shape == (64,) for i in ids)  # closed shapes: all have one
+    assert all(dnas[i] is not None and dnas[i].shape == (N_SHAPE_DNA,) for i in ids)
+    ranking = PRESET_RANKINGS["robust"]
+    assert ranking.fusion > 0 and ranking.dna_fusion > 0
 
     query = mesh_bytes("torus", 2)
     body = _search_all(service, query, len(ids))
     assert body["ranking"] == "fused" and body["ranking_reason"] is None
     order = [m["shape_id"] for m in body["matches"]]
     distances = np.array([m["distance"] for m in body["matches"]])
-    own = global_features(load_mesh(query, "off"))
-    fused = fuse(distances, l1_distances(own, np.stack([stored[i] for i in order])), 0.5)
+    own = global_descriptors(load_mesh(query, "off"))
+    bof = l1_distances(own.histogram, np.stack([stored[i] for i in order]))
+    dna = shape_dna_distances(own.shape_dna, np.stack([dnas[i] for i in order]))[0]
+    fused = fuse(distances, bof, ranking.fusion, also=[(dna, ranking.dna_fusion)])
     expected = np.array(order)[np.lexsort((order, fused))]
     assert order == expected.tolist()
     assert body["matches"][0]["label"] == "torus"
@@ -65,7 +72,24 @@ def test_complete_queries_are_fused_and_partial_ones_raw(make_settings, live_ser
     raw = [m["distance"] for m in partial["matches"]]
     assert raw == sorted(raw)
 
-    # a shape stored before the column (no histogram): the complete query falls back to eq. 9, and says why
+    # a shape stored before Shape-DNA: the complete query is fused with the histogram alone, and says why
+    with engine.begin() as connection:
+        connection.execute(sa.text("UPDATE dictionaries SET shape_dna = NULL WHERE shape_id = :id"), {"id": ids[2]})
+        touch = sa.text("UPDATE shapes SET updated_at = :now WHERE id = :id")  # so that the index re-reads it
+        connection.execute(touch, {"id": ids[2], "now": utcnow()})
+    deadline = time.monotonic() + 10
+    while (body := _search_all(service, query, len(ids)))["ranking_reason"] is None:
+        assert time.monotonic() < deadline, "the index did not pick up the change"
+        time.sleep(0.2)
+    assert body["ranking"] == "fused" and "Shape-DNA" in body["ranking_reason"]
+    assert "reindex" in body["ranking_reason"]
+    order = [m["shape_id"] for m in body["matches"]]
+    distances = np.array([m["distance"] for m in body["matches"]])
+    bof = l1_distances(own.histogram, np.stack([stored[i] for i in order]))
+    fused = fuse(distances, bof, 0.5)  # the histogram's share of the global weight: a half, robust's fusion before
+    assert order == np.array(order)[np.lexsort((order, fused))].tolist()
+
+    # a shape stored before the histogram too: the complete query falls back to eq. 9, and says why
     with engine.begin() as connection:
         connection.execute(sa.text("UPDATE dictionaries SET bof = NULL WHERE shape_id = :id"), {"id": ids[1]})
         touch = sa.text("UPDATE shapes SET updated_at = :now WHERE id = :id")  # so that the index re-reads it
@@ -86,3 +110,33 @@ def _search_all(service, data: bytes, n: int) -> dict:
     body = response.json()
     assert len(body["matches"]) == n
     return body
+
+
+def test_shape_dna_decides_between_two_candidates_that_eq9_and_the_histogram_tie():
+    """The ranking step alone: two candidates equal in eq. 9 and in bag-of-features distance are told apart by
+    Shape-DNA; without a Shape-DNA for one of them the fusion leaves it out and says so."""
+    from types import SimpleNamespace
+
+    from app.services.queries import QueryInfo
+    from app.services.search import _ranking_scores
+    from app.store.index import IndexSnapshot
+
+    n = 3
+    histograms = np.full((n, 64), 1 / 64, dtype=np.float32)
+    weyl = (4 * np.pi * np.arange(1, N_SHAPE_DNA + 1)).astype(np.float32)
+    dnas = np.stack([weyl * 1.5, weyl * 1.01, weyl * 2.0])  # the query's is weyl: candidate 1 is nearest
+    candidates = IndexSnapshot(
+        np.arange(1, n + 1), np.zeros((n, 10, 12), np.float32), np.array(["a"] * n, dtype=object),
+        np.array(["x"] * n, dtype=object), np.zeros(n, bool), histograms, dnas,
+    )
+    distances = np.array([0.1, 0.1, 0.1])
+    services = SimpleNamespace(params=SimpleNamespace(preset="robust"))
+    query = QueryInfo(vertices=10, faces=16, descriptors=10, boundary_vertices_excluded=0, components_removed=0,
+                      area=1.0)
+    scores, ranking, reason = _ranking_scores(services, candidates, distances, np.arange(n), query,
+                                              histograms[0], weyl)
+    assert ranking == "fused" and reason is None and int(np.argmin(scores)) == 1
+    candidates.shape_dna[1] = np.nan
+    scores, ranking, reason = _ranking_scores(services, candidates, distances, np.arange(n), query,
+                                              histograms[0], weyl)
+    assert ranking == "fused" and "Shape-DNA" in reason and np.allclose(scores, scores[0])

@@ -140,24 +140,29 @@ def test_reindex_redescribes_other_params_versions_and_resumes(make_settings, ba
 
 
 @pytest.mark.parametrize("backend", ["sqlite"])
-def test_reindex_also_redescribes_complete_shapes_stored_without_a_bag_of_features(make_settings, backend):
+def test_reindex_also_redescribes_complete_shapes_stored_without_a_global_descriptor(make_settings, backend):
     import numpy as np
 
-    settings = make_settings(backend)  # robust: complete queries are fused
+    settings = make_settings(backend)  # robust: complete queries are fused with the histogram and Shape-DNA
     target = settings.params().version
     engine = make_engine(settings)
     writer = session_factory(engine, write=True)
     blobs = BlobStore(settings.data_dir)
+    histogram, dna = np.full(64, 1 / 64), np.arange(1, 31, dtype=np.float32)
+    stored = ((57, 0, None, None), (58, 0, histogram, dna), (59, 12, None, None), (60, 0, histogram, None))
     with transaction(writer) as session:
-        for variant, boundary, bof in ((57, 0, None), (58, 0, np.full(64, 1 / 64)), (59, 12, None)):
+        for variant, boundary, bof, shape_dna in stored:
             shape, job = _shape(
                 session, blobs, mesh_bytes("torus", variant), status="ready", params_version=target,
                 boundary_vertices_excluded=boundary,
             )
             session.execute(update(Job).where(Job.id == job.id).values(status="done"))
-            ShapeRepository(session).put_dictionary(shape.id, target, np.zeros((10, 12)), 0.0, bof=bof)
-    # only the complete shape without one: the other complete shape has it, the partial one is never fused
-    assert "1 shape(s) to re-describe, 1 job(s) queued now" in _cli(settings, "reindex", "--no-wait").stdout
+            ShapeRepository(session).put_dictionary(
+                shape.id, target, np.zeros((10, 12)), 0.0, bof=bof, shape_dna=shape_dna
+            )
+    # the complete shapes without a histogram or without Shape-DNA: the one with both is current, the partial one
+    # is never fused
+    assert "2 shape(s) to re-describe, 2 job(s) queued now" in _cli(settings, "reindex", "--no-wait").stdout
     engine.dispose()
 
 
