@@ -148,7 +148,7 @@ PRESETS: dict[str, Params] = {
     # the first fifth: pooled partial Top-3 +1.8 [+0.6, +2.9] (watertight07 +2.0 [+0.7, +3.2], sumner_poses +0.0
     # [-2.4, +2.4]), complete FT +0.005 [+0.001, +0.008]. Each change changed its version (r1-5e5677548244 ->
     # r1-a43341858290 -> r1-806f7e61eba9 -> this one): stored shapes need `sparseshape reindex`.
-    "robust": Params(preset="robust", cap_holes=True, max_iter=50, time_window=0.3),
+    "robust": Params(preset="robust", cap_holes=True, max_iter=50, time_window=0.4),
 }
 
 

@@ -185,6 +185,6 @@ def test_robust_preset_differs_from_paper_only_where_documented():
     robust, paper = PRESETS["robust"], PRESETS["paper"]
     assert robust.version != paper.version
     assert (robust.ksvd_coding, robust.ksvd_replacement) == ("greedy", "unused")
-    assert robust.time_window == 0.3 and paper.time_window == 0.1
+    assert robust.time_window == 0.4 and paper.time_window == 0.1
     assert replace(robust, preset="paper", cap_holes=False, max_iter=paper.max_iter, time_window=paper.time_window,
                    ksvd_coding=paper.ksvd_coding, ksvd_replacement=paper.ksvd_replacement) == paper
