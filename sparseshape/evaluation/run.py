@@ -333,16 +333,15 @@ def _partial_queries(
                 continue
             ours = level["distances"]["ours"]
             bof = baselines.l1_distances(level["bof"], db_features[0])[0]
+            dna = baselines.shape_dna_distances(level["dna"], db_features[1])[0]
             if run.ranking.calibrates(has_boundary=True):
                 assert complete is not None
                 ours = _calibrated(ours, complete, i, run.ranking)
-            if run.ranking.fuses(has_boundary=True):
-                ours = fuse(ours, bof, run.ranking.fusion, exclude=i)
-            distances = {
-                "ours": ours,
-                "hks_bof": bof,
-                "shape_dna": baselines.shape_dna_distances(level["dna"], db_features[1])[0],
-            }
+            if run.ranking.fuses(has_boundary=True):  # scope "all": Shape-DNA joins as for complete queries
+                dna_weight = run.ranking.dna_fusion
+                also = [(dna, dna_weight)] if dna_weight > 0 else []
+                ours = fuse(ours, bof, run.ranking.fusion, exclude=i, also=also)
+            distances = {"ours": ours, "hks_bof": bof, "shape_dna": dna}
             records.append(_partial_record(shape, kind, level, plan, distances, labels, i))
             if swept is not None:
                 _sweep_record(swept, labels, shape, kind, level, i)
