@@ -1,4 +1,5 @@
-"""Heat kernel signatures: plain HKS at given times, and the paper's I-HKS with adaptive times (§3.3)."""
+"""Heat kernel signatures: plain HKS at given times, the paper's I-HKS with adaptive times (§3.3), and the
+scale-invariant HKS (an option of `Params.signature`)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import numpy as np
 from sparseshape.errors import SpectrumError
 
 LN10 = float(np.log(10.0))
+SIGNATURES = ("ihks", "sihks")
 
 
 def hks(eigenvalues: np.ndarray, eigenvectors: np.ndarray, times: np.ndarray) -> np.ndarray:
@@ -85,6 +87,46 @@ def ihks(eigenvalues: np.ndarray, eigenvectors: np.ndarray, n_times: int = 10, w
     """
     signature = hks(eigenvalues, eigenvectors, ihks_times(eigenvalues, n_times, window))
     return unit_rows(signature)
+
+
+# The scale-invariant HKS grid (`sihks`): quarter-octave steps from 6 octaves below t_min over 24 octaves, wide
+# enough that log h is flat at both ends for any shape of 100 eigenpairs (t_max / t_min = lambda_max / lambda_1 is
+# far below 2^18), so that a shift of the whole curve moves the signal inside the window, not out of it.
+SIHKS_STEPS_PER_OCTAVE = 4
+SIHKS_OCTAVES_BELOW = 6
+SIHKS_OCTAVES = 24
+
+
+def sihks_times(eigenvalues: np.ndarray) -> np.ndarray:
+    """The log-spaced diffusion times of `sihks`: a fixed count, anchored at the I-HKS ``t_min`` of the spectrum."""
+    t_min = ihks_times(eigenvalues, 2, 1.0)[0]
+    steps = np.arange(SIHKS_OCTAVES * SIHKS_STEPS_PER_OCTAVE + 1) / SIHKS_STEPS_PER_OCTAVE - SIHKS_OCTAVES_BELOW
+    return t_min * np.exp2(steps)
+
+
+def sihks(eigenvalues: np.ndarray, eigenvectors: np.ndarray, n_times: int = 10) -> np.ndarray:
+    """Scale-invariant HKS (Kokkinos & Bronstein, CVPR 2010): the HKS at log-spaced times, its log differentiated
+    along log-time, and the magnitudes of that curve's discrete Fourier transform, unit-normalised per row.
+
+    A change of scale, or of the area a partial shape keeps, multiplies the times at which the same heat
+    diffusion happens: a shift along log-time, which the Fourier magnitudes ignore. So the descriptor of a part
+    of a shape does not depend on how the part's own spectrum places its times, unlike `ihks`, whose times come
+    from the part's ``lambda_1`` (which a cut limb moves most). The log removes the ``1 / area`` amplitude,
+    the derivative the constant. Frequencies 1 .. n_times are kept; the constant term (the log ratio of ``h`` at
+    the two ends of the window, which depends on the truncated spectrum's ``h(x, 0)``) is left out.
+
+    Returns
+    -------
+    ndarray of shape (n_vertices, n_times), float64
+    """
+    times = sihks_times(eigenvalues)
+    signature = hks(eigenvalues, eigenvectors, times)
+    log_signature = np.log(np.maximum(signature, np.finfo(np.float64).tiny))
+    slope = np.diff(log_signature, axis=1)
+    magnitudes = np.abs(np.fft.rfft(slope, axis=1))
+    if magnitudes.shape[1] < n_times + 1:
+        raise ValueError(f"n_times must be at most {magnitudes.shape[1] - 1} for sihks, got {n_times}")
+    return unit_rows(magnitudes[:, 1 : n_times + 1])
 
 
 def unit_rows(values: np.ndarray) -> np.ndarray:

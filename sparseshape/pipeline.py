@@ -10,7 +10,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 import numpy as np
 
 from sparseshape.capping import cap_holes
-from sparseshape.descriptors import ihks
+from sparseshape.descriptors import SIGNATURES, ihks, sihks
 from sparseshape.errors import InvalidMeshError, SpectrumError
 from sparseshape.mesh import Mesh, grow_mask
 from sparseshape.pieces import Piece, PieceInfo, split_pieces, unused_reason
@@ -27,7 +27,12 @@ MIN_VERTICES = 20
 # Fields added after results were stored, each with the value that reproduces the code from before it existed. At
 # that value a field is left out of `Params.version`, so the parameter sets of that time keep their version and
 # their stored dictionaries stay valid; at any other value it enters the hash like every field.
-UNVERSIONED_AT = {"ksvd_coding": "keep-better", "ksvd_replacement": "unused+duplicates", "min_piece_share": None}
+UNVERSIONED_AT = {
+    "ksvd_coding": "keep-better",
+    "ksvd_replacement": "unused+duplicates",
+    "min_piece_share": None,
+    "signature": "ihks",
+}
 
 
 @dataclass(frozen=True)
@@ -42,6 +47,10 @@ class Params:
         Laplace-Beltrami eigenpairs used for the HKS (paper: 100).
     n_times : int
         Dimension of an I-HKS descriptor (paper: 10).
+    signature : {"ihks", "sihks"}
+        The local descriptor: "ihks" (paper) the HKS at ``n_times`` adaptive times, or "sihks" the scale-invariant
+        HKS (`sparseshape.descriptors.sihks`: Fourier magnitudes of the log-HKS slope over a fixed log-time grid,
+        ``n_times`` of them), which ignores `time_window`.
     time_window : float
         Share of ``[t_min, t_max]`` the times span (paper: 1/10).
     boundary_rings : int
@@ -83,6 +92,7 @@ class Params:
     preset: str = "paper"
     n_eigenpairs: int = 100
     n_times: int = 10
+    signature: str = "ihks"
     time_window: float = 0.1
     boundary_rings: int = 1
     n_atoms: int = 12
@@ -101,6 +111,7 @@ class Params:
         checks = [
             (self.n_eigenpairs >= 3, "n_eigenpairs must be >= 3"),
             (self.n_times >= 2, "n_times must be >= 2"),
+            (self.signature in SIGNATURES, f"signature must be one of {SIGNATURES}"),
             (0 < self.time_window <= 1, "time_window must be in (0, 1]"),
             (self.boundary_rings >= 0, "boundary_rings must be >= 0"),
             (self.n_atoms >= 2, "n_atoms must be >= 2"),
@@ -404,7 +415,10 @@ def _spectral_descriptors(mesh: Mesh, params: Params) -> _Spectral:
 
     started = time.perf_counter()
     # rows past n_vertices belong to cap vertices and are never kept
-    all_descriptors = ihks(eigenvalues, eigenvectors[: mesh.n_vertices], params.n_times, params.time_window)
+    if params.signature == "sihks":
+        all_descriptors = sihks(eigenvalues, eigenvectors[: mesh.n_vertices], params.n_times)
+    else:
+        all_descriptors = ihks(eigenvalues, eigenvectors[: mesh.n_vertices], params.n_times, params.time_window)
     excluded = grow_mask(mesh.faces, mesh.boundary_vertices, rings=params.boundary_rings)
     kept_vertices = np.flatnonzero(~excluded)
     timings["descriptors"] = time.perf_counter() - started

@@ -40,6 +40,7 @@ CACHE_REVISION = 2
 DESCRIPTOR_FIELDS = (
     "n_eigenpairs",
     "n_times",
+    "signature",
     "time_window",
     "boundary_rings",
     "laplacian",

@@ -1,11 +1,12 @@
-"""HKS and I-HKS: definition, adaptive times, unit norm, invariance to rigid motion and scale."""
+"""HKS, I-HKS and scale-invariant HKS: definition, adaptive times, unit norm, invariance to rigid motion and scale."""
 
 import numpy as np
 import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from sparseshape.descriptors import LN10, hks, ihks, ihks_times
+import sparseshape.descriptors as descriptors_module
+from sparseshape.descriptors import LN10, hks, ihks, ihks_times, sihks, sihks_times
 from sparseshape.errors import SpectrumError
 from sparseshape.spectrum import eigenpairs, laplacian
 
@@ -68,3 +69,39 @@ def test_ihks_is_invariant_to_rotation_translation_and_scale(bumpy):
     moved = 7.5 * vertices @ rotation.T + np.array([3.0, -2.0, 100.0])
     transformed = ihks(*spectrum_of(moved, faces))
     assert np.abs(transformed - reference).max() < 1e-6
+
+
+def test_sihks_is_unit_norm_and_varies_over_the_surface(bumpy):
+    values, vectors = spectrum_of(*bumpy)
+    descriptors = sihks(values, vectors, n_times=10)
+    assert descriptors.shape == (len(bumpy[0]), 10)
+    np.testing.assert_allclose(np.linalg.norm(descriptors, axis=1), 1.0, rtol=1e-12)
+    assert np.ptp(descriptors[:, 1]) > 1e-3
+    times = sihks_times(values)
+    assert times[0] < ihks_times(values)[0] / 32 and times[-1] > 100 * 4 * LN10 / values[1]
+
+
+def test_sihks_ignores_a_shift_of_its_time_grid_where_ihks_does_not(bumpy, monkeypatch):
+    """The point of the signature: the same diffusion read at times scaled by 2^(1/4) .. 2^2 (what a partial shape's
+    own spectrum does to the anchor) moves the rows several times less, relative to how they differ over the
+    surface, than the same scaling of the times moves I-HKS."""
+    values, vectors = spectrum_of(*bumpy)
+
+    def drift(before, after):
+        spread = np.linalg.norm(before - before.mean(axis=0), axis=1).mean()
+        return np.linalg.norm(after - before, axis=1).mean() / spread
+
+    reference, reference_ihks = sihks(values, vectors), ihks(values, vectors)
+    for octaves in (0.25, 1.0, 2.0):
+        monkeypatch.setattr(descriptors_module, "SIHKS_OCTAVES_BELOW", 6 - octaves)
+        shifted = sihks(values, vectors)
+        assert np.einsum("ij,ij->i", reference, shifted).min() > 0.99
+        shifted_ihks = hks(values, vectors, ihks_times(values) * 2**octaves)
+        shifted_ihks /= np.linalg.norm(shifted_ihks, axis=1, keepdims=True)
+        assert drift(reference, shifted) < drift(reference_ihks, shifted_ihks) / 3
+
+
+def test_sihks_needs_enough_frequencies(bumpy):
+    values, vectors = spectrum_of(*bumpy)
+    with pytest.raises(ValueError, match="n_times"):
+        sihks(values, vectors, n_times=500)
