@@ -17,8 +17,8 @@ from threadpoolctl import threadpool_limits
 
 from bench.meshes import bumpy_sphere, bumpy_torus
 from sparseshape import Params, distance, load_mesh
-from sparseshape.descriptors import ihks
 from sparseshape.mesh import grow_mask
+from sparseshape.pipeline import local_descriptors
 from sparseshape.sparse import ksvd
 from sparseshape.spectrum import eigenpairs, laplacian
 
@@ -41,10 +41,10 @@ def stage_rows(name: str, data: bytes, params: Params, repeats: int) -> list[dic
     rows.append({"mesh": name, "stage": "laplacian", "seconds": seconds, "note": params.laplacian})
     seconds, (values, vectors) = best_of(repeats, eigenpairs, L, M, params.n_eigenpairs)
     rows.append({"mesh": name, "stage": "eigenpairs", "seconds": seconds, "note": f"k={params.n_eigenpairs}"})
-    seconds, descriptors = best_of(repeats, ihks, values, vectors, params.n_times, params.time_window)
+    seconds, descriptors = best_of(repeats, local_descriptors, values, vectors, params)
     kept = ~grow_mask(mesh.faces, mesh.boundary_vertices, params.boundary_rings)
     descriptors = descriptors[kept]
-    rows.append({"mesh": name, "stage": "i-hks", "seconds": seconds, "note": f"{len(descriptors)} descriptors"})
+    rows.append({"mesh": name, "stage": params.signature, "seconds": seconds, "note": f"{len(descriptors)} descriptors"})
     ksvd(descriptors[:100], params.n_atoms, params.sparsity, max_iter=2, seed=params.seed)  # compile first
     seconds, learned = best_of(
         1, ksvd, descriptors, params.n_atoms, params.sparsity, params.max_iter, params.tolerance, params.seed

@@ -157,9 +157,12 @@ PRESETS: dict[str, Params] = {
     # [t_min, t_max] instead of the paper's tenth: pooled partial Top-3 +2.2 [+0.9, +3.5] (watertight07 +2.4,
     # sumner_poses +0.4 [-2.1, +2.9]), complete FT +0.008 [+0.003, +0.012]; over the first three tenths instead of
     # the first fifth: pooled partial Top-3 +1.8 [+0.6, +2.9] (watertight07 +2.0 [+0.7, +3.2], sumner_poses +0.0
-    # [-2.4, +2.4]), complete FT +0.005 [+0.001, +0.008]. Each change changed its version (r1-5e5677548244 ->
-    # r1-a43341858290 -> r1-806f7e61eba9 -> this one): stored shapes need `sparseshape reindex`.
-    "robust": Params(preset="robust", cap_holes=True, max_iter=50, time_window=0.4),
+    # [-2.4, +2.4]), complete FT +0.005 [+0.001, +0.008]; over four tenths: +1.5 [+0.3, +2.6]. Then the
+    # scale-invariant HKS instead of I-HKS (no window; measured against the window of 0.4): holes Top-3 +2.4
+    # [+0.4, +4.3] pooled, cuts +0.1 [-2.1, +2.2], complete FT +0.015 [+0.009, +0.022]. Each change changed its
+    # version (r1-5e5677548244 -> r1-a43341858290 -> r1-806f7e61eba9 -> r1-be9c309a53f9 -> r1-5955440e9ca7 ->
+    # this one): stored shapes need `sparseshape reindex`.
+    "robust": Params(preset="robust", cap_holes=True, max_iter=50, signature="sihks"),
 }
 
 
@@ -204,6 +207,13 @@ class ShapeDescription:
     @property
     def n_descriptors(self) -> int:
         return int(self.descriptors.shape[0])
+
+
+def local_descriptors(eigenvalues: np.ndarray, eigenvectors: np.ndarray, params: Params) -> np.ndarray:
+    """Every vertex's descriptor ``(n_vertices, n_times)`` from its spectrum: `Params.signature`'s choice."""
+    if params.signature == "sihks":
+        return sihks(eigenvalues, eigenvectors, params.n_times)
+    return ihks(eigenvalues, eigenvectors, params.n_times, params.time_window)
 
 
 def describe(mesh: Mesh, params: Params | None = None) -> ShapeDescription:
@@ -415,10 +425,7 @@ def _spectral_descriptors(mesh: Mesh, params: Params) -> _Spectral:
 
     started = time.perf_counter()
     # rows past n_vertices belong to cap vertices and are never kept
-    if params.signature == "sihks":
-        all_descriptors = sihks(eigenvalues, eigenvectors[: mesh.n_vertices], params.n_times)
-    else:
-        all_descriptors = ihks(eigenvalues, eigenvectors[: mesh.n_vertices], params.n_times, params.time_window)
+    all_descriptors = local_descriptors(eigenvalues, eigenvectors[: mesh.n_vertices], params)
     excluded = grow_mask(mesh.faces, mesh.boundary_vertices, rings=params.boundary_rings)
     kept_vertices = np.flatnonzero(~excluded)
     timings["descriptors"] = time.perf_counter() - started

@@ -64,6 +64,7 @@ def test_params_version_is_stable_and_tracks_every_parameter():
     assert replace(Params(), preset="renamed").version == Params().version
     for change in [dict(sparsity=3), dict(n_atoms=24), dict(max_iter=10), dict(laplacian="cotangent"),
                    dict(boundary_rings=2), dict(seed=4), dict(time_window=0.2), dict(ksvd_coding="keep-better"),
+                   dict(signature="sihks"),
                    dict(ksvd_replacement="unused+duplicates")]:
         assert replace(Params(), **change).version != Params().version, change
     with pytest.raises(ValueError, match="sparsity"):
@@ -81,10 +82,12 @@ def test_the_old_ksvd_variant_keeps_the_version_it_had_before_the_fields_existed
     near-duplicate replacement of issue 8 still hash to the version robust had before issue 13, and the preset's
     change of coding gave it a new one (its stored shapes are re-described by `sparseshape reindex`)."""
     old_robust = replace(
-        PRESETS["robust"], ksvd_coding="keep-better", ksvd_replacement="unused+duplicates", time_window=0.1
+        PRESETS["robust"], ksvd_coding="keep-better", ksvd_replacement="unused+duplicates", signature="ihks"
     )
     assert old_robust.version == "r1-5e5677548244"
-    assert replace(PRESETS["robust"], time_window=0.1).version == "r1-a43341858290"  # robust before its window
+    ihks_robust = replace(PRESETS["robust"], signature="ihks")
+    assert ihks_robust.version == "r1-a43341858290"  # robust before its window
+    assert replace(ihks_robust, time_window=0.4).version == "r1-5955440e9ca7"  # robust before the scale-invariant HKS
     assert PRESETS["robust"].version != old_robust.version
     variants = {replace(Params(), ksvd_coding=c, ksvd_replacement=r).version
                 for c in KSVD_CODINGS for r in KSVD_REPLACEMENTS}
@@ -185,6 +188,6 @@ def test_robust_preset_differs_from_paper_only_where_documented():
     robust, paper = PRESETS["robust"], PRESETS["paper"]
     assert robust.version != paper.version
     assert (robust.ksvd_coding, robust.ksvd_replacement) == ("greedy", "unused")
-    assert robust.time_window == 0.4 and paper.time_window == 0.1
-    assert replace(robust, preset="paper", cap_holes=False, max_iter=paper.max_iter, time_window=paper.time_window,
+    assert robust.signature == "sihks" and paper.signature == "ihks"
+    assert replace(robust, preset="paper", cap_holes=False, max_iter=paper.max_iter, signature=paper.signature,
                    ksvd_coding=paper.ksvd_coding, ksvd_replacement=paper.ksvd_replacement) == paper
