@@ -44,7 +44,9 @@ def stage_rows(name: str, data: bytes, params: Params, repeats: int) -> list[dic
     seconds, descriptors = best_of(repeats, local_descriptors, values, vectors, params)
     kept = ~grow_mask(mesh.faces, mesh.boundary_vertices, params.boundary_rings)
     descriptors = descriptors[kept]
-    rows.append({"mesh": name, "stage": params.signature, "seconds": seconds, "note": f"{len(descriptors)} descriptors"})
+    rows.append(
+        {"mesh": name, "stage": params.signature, "seconds": seconds, "note": f"{len(descriptors)} descriptors"}
+    )
     ksvd(descriptors[:100], params.n_atoms, params.sparsity, max_iter=2, seed=params.seed)  # compile first
     seconds, learned = best_of(
         1, ksvd, descriptors, params.n_atoms, params.sparsity, params.max_iter, params.tolerance, params.seed
