@@ -1,7 +1,7 @@
 """Where the API computes: a bounded pool of child processes that parse and describe meshes, and a scorer
 that scores queries in the API process itself, so the event loop never computes.
 
-Describing (parse, clean, spectrum, I-HKS) runs in spawned children with one BLAS/numba thread each: it is
+Describing (parse, clean, spectrum, HKS descriptors) runs in spawned children with one BLAS/numba thread each: it is
 single-threaded work with native pools that would fight each other across processes. The children return the
 query's descriptors and cleaned mesh (``describe_upload``), never receive the dictionaries: pickling the
 (S, 10, 12) index to a child on every query cost 46 MB at 100k shapes. Scoring runs in the request's thread
