@@ -95,6 +95,8 @@ def ihks(eigenvalues: np.ndarray, eigenvectors: np.ndarray, n_times: int = 10, w
 SIHKS_STEPS_PER_OCTAVE = 4
 SIHKS_OCTAVES_BELOW = 6
 SIHKS_OCTAVES = 24
+# Fourier bins of the slope (one sample fewer than the grid), the constant term included.
+SIHKS_BINS = SIHKS_OCTAVES * SIHKS_STEPS_PER_OCTAVE // 2 + 1
 
 
 def sihks_times(eigenvalues: np.ndarray) -> np.ndarray:
@@ -119,13 +121,12 @@ def sihks(eigenvalues: np.ndarray, eigenvectors: np.ndarray, n_times: int = 10) 
     -------
     ndarray of shape (n_vertices, n_times), float64
     """
-    times = sihks_times(eigenvalues)
-    signature = hks(eigenvalues, eigenvectors, times)
+    if n_times > SIHKS_BINS - 1:
+        raise ValueError(f"n_times must be at most {SIHKS_BINS - 1} for sihks, got {n_times}")
+    signature = hks(eigenvalues, eigenvectors, sihks_times(eigenvalues))
     log_signature = np.log(np.maximum(signature, np.finfo(np.float64).tiny))
     slope = np.diff(log_signature, axis=1)
     magnitudes = np.abs(np.fft.rfft(slope, axis=1))
-    if magnitudes.shape[1] < n_times + 1:
-        raise ValueError(f"n_times must be at most {magnitudes.shape[1] - 1} for sihks, got {n_times}")
     return unit_rows(magnitudes[:, 1 : n_times + 1])
 
 

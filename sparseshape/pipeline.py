@@ -1,4 +1,5 @@
-"""From a cleaned mesh to its I-HKS descriptors and K-SVD dictionary, under one explicit parameter set."""
+"""From a cleaned mesh to its HKS descriptors (`Params.signature`) and K-SVD dictionary, under one explicit
+parameter set."""
 
 from __future__ import annotations
 
@@ -217,7 +218,7 @@ def local_descriptors(eigenvalues: np.ndarray, eigenvectors: np.ndarray, params:
 
 
 def describe(mesh: Mesh, params: Params | None = None) -> ShapeDescription:
-    """I-HKS descriptors and the K-SVD dictionary of a database shape.
+    """HKS descriptors (`Params.signature`) and the K-SVD dictionary of a database shape.
 
     Raises
     ------
