@@ -31,6 +31,7 @@ import numpy as np
 
 CALIBRATIONS = ("none", "znorm", "csls")
 SCOPES = ("complete", "all")
+SAMPLES = ("library", "procedural")
 
 
 @dataclass(frozen=True)
@@ -53,6 +54,10 @@ class Ranking:
         Share of a query's descriptors averaged for a query with a boundary: those reconstructed best.
     csls_k : int
         Neighbours in the ``csls`` mean.
+    sample : {"library", "procedural"}
+        What the calibration statistics come from: the other library shapes (an evaluation can leave the query's
+        source out; a service's library changes with every upload), or the fixed procedural shapes of
+        `sparseshape.calibration` (a function of the dictionary alone: what the service stores at ingest).
     symmetric : bool
         Rank a complete query (no boundary) by the mean of both directions of eq. 9: the query's descriptors
         under the candidate's dictionary and the candidate's descriptors under the query's (`symmetrised`). A hub
@@ -67,10 +72,13 @@ class Ranking:
     fusion: float = 0.0
     symmetric: bool = False
     dna_fusion: float = 0.0
+    sample: str = "library"
 
     def __post_init__(self) -> None:
         if self.calibration not in CALIBRATIONS:
             raise ValueError(f"calibration must be one of {CALIBRATIONS}; got {self.calibration!r}")
+        if self.sample not in SAMPLES:
+            raise ValueError(f"sample must be one of {SAMPLES}; got {self.sample!r}")
         if self.scope not in SCOPES:
             raise ValueError(f"scope must be one of {SCOPES}; got {self.scope!r}")
         if not 0 < self.trim <= 1:

@@ -37,7 +37,7 @@ import numba
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from sparseshape import bof
+from sparseshape import bof, calibration
 from sparseshape.evaluation import baselines, measures, metrics
 from sparseshape.evaluation.cache import StageKeys, code_digest, dictionary_key
 from sparseshape.evaluation.incomplete import DEFAULT_TARGETS, N_HOLES
@@ -240,10 +240,13 @@ def run_evaluation(
         if "complete" in plan.kinds or ranking.calibration != "none":
             with run.timed("complete"):
                 complete = _score(run, stack, [r["descriptors"] for _, r in database], "complete shapes")
-        records = _partial_queries(run, database, plan, scoring, vocabulary, (db_bof, db_dna), swept, complete)
+        calibrator = _calibrator(run, stack, complete)
+        records = _partial_queries(run, database, plan, scoring, vocabulary, (db_bof, db_dna), swept, calibrator)
         if "complete" in plan.kinds:
             assert complete is not None
-            records += _complete_queries(run, database, complete, db_bof, db_dna, _shipped_bof(database, ranking))
+            records += _complete_queries(
+                run, database, complete, db_bof, db_dna, _shipped_bof(database, ranking), calibrator
+            )
     run.timings["total"] = time.perf_counter() - started
     run.timings["describe_mean_per_shape"] = float(np.mean([r["seconds"] for _, r in database]))
     return _assemble_report(folder, run, database, records, plan, workers, swept=swept, code=code)
@@ -310,7 +313,7 @@ def _partial_queries(
     vocabulary: baselines.Vocabulary,
     db_features: tuple[np.ndarray, np.ndarray],
     swept: _Sweep | None,
-    complete: np.ndarray | None,
+    calibrator: Calibrator | None,
 ) -> list[dict[str, Any]]:
     """Cut, describe and score every partial query; one outcome record per query that worked."""
     if not plan.partial:
@@ -335,8 +338,8 @@ def _partial_queries(
             bof = baselines.l1_distances(level["bof"], db_features[0])[0]
             dna = baselines.shape_dna_distances(level["dna"], db_features[1])[0]
             if run.ranking.calibrates(has_boundary=True):
-                assert complete is not None
-                ours = _calibrated(ours, complete, i, run.ranking)
+                assert calibrator is not None
+                ours = calibrator(ours, i)
             if run.ranking.fuses(has_boundary=True):  # scope "all": Shape-DNA joins as for complete queries
                 dna_weight = run.ranking.dna_fusion
                 also = [(dna, dna_weight)] if dna_weight > 0 else []
@@ -413,12 +416,14 @@ def _complete_queries(
     db_bof: np.ndarray,
     db_dna: np.ndarray,
     shipped_bof: np.ndarray | None = None,
+    calibrator: Calibrator | None = None,
 ) -> list[dict[str, Any]]:
     """Every database shape against all the others (itself left out): one outcome record each."""
     labels = [s.label for s, _ in database]
     ours = symmetrised(complete) if run.ranking.symmetric else complete
     if run.ranking.calibrates(has_boundary=False):
-        ours = np.stack([_calibrated(row, complete, i, run.ranking) for i, row in enumerate(complete)])
+        assert calibrator is not None
+        ours = np.stack([calibrator(row, i) for i, row in enumerate(complete)])
     dna = baselines.shape_dna_distances(db_dna, db_dna)
     if shipped_bof is not None:
         fused_with = baselines.l1_distances(shipped_bof, shipped_bof)
@@ -451,14 +456,35 @@ def _complete_queries(
     return records
 
 
-def _calibrated(row: np.ndarray, complete: np.ndarray, source: int, ranking: Ranking) -> np.ndarray:
-    """A query's distances calibrated against every other library shape: the complete shapes' distances to each
-    dictionary, that dictionary's own shape and the query's source left out (`sparseshape.ranking`)."""
-    sample = complete.astype(np.float64, copy=True)
-    np.fill_diagonal(sample, np.nan)
-    sample[source, :] = np.nan
-    shift, scale = calibration_stats(sample, ranking.calibration, ranking.csls_k)
-    return calibrate(row, shift, scale)
+# A query's distances (S,) and the database index of its source -> its calibrated distances
+Calibrator = Callable[[np.ndarray, int], np.ndarray]
+
+
+def _calibrator(run: _Run, stack: np.ndarray, complete: np.ndarray | None) -> Calibrator | None:
+    """How a query's distances are calibrated under ``run.ranking`` (`sparseshape.ranking`), None when they are
+    not: against every other library shape (``sample="library"``: the complete shapes' distances to each
+    dictionary, that dictionary's own shape and the query's source left out), or against the procedural sample
+    the service scores every dictionary with at ingest (``"procedural"``, `sparseshape.calibration`)."""
+    ranking = run.ranking
+    if ranking.calibration == "none":
+        return None
+    if ranking.sample == "procedural":
+        with run.timed("calibration sample"):
+            sample = calibration.calibration_sample(run.params)
+            shift, scale = calibration.dictionary_calibration(
+                stack, sample, run.params.sparsity, ranking.calibration
+            )
+        return lambda row, source: calibrate(row, shift, scale)
+    assert complete is not None
+
+    def against_library(row: np.ndarray, source: int) -> np.ndarray:
+        sample = complete.astype(np.float64, copy=True)
+        np.fill_diagonal(sample, np.nan)
+        sample[source, :] = np.nan
+        shift, scale = calibration_stats(sample, ranking.calibration, ranking.csls_k)
+        return calibrate(row, shift, scale)
+
+    return against_library
 
 
 def _score(run: _Run, stack: np.ndarray, descriptor_sets: list[np.ndarray], stage: str) -> np.ndarray:
