@@ -55,9 +55,11 @@ class Ranking:
     csls_k : int
         Neighbours in the ``csls`` mean.
     sample : {"library", "procedural"}
-        What the calibration statistics come from: the other library shapes (an evaluation can leave the query's
-        source out; a service's library changes with every upload), or the fixed procedural shapes of
-        `sparseshape.calibration` (a function of the dictionary alone: what the service stores at ingest).
+        What the calibration statistics come from: library shapes (an evaluation leaves the query's source out),
+        or the fixed procedural shapes of `sparseshape.calibration` (a function of the dictionary alone).
+    sample_shapes : int
+        With ``sample="library"``: at most this many library shapes, those first in the order of their content
+        hash (an order no arrival order changes, `sparseshape.calibration.library_sample`); 0: every one.
     symmetric : bool
         Rank a complete query (no boundary) by the mean of both directions of eq. 9: the query's descriptors
         under the candidate's dictionary and the candidate's descriptors under the query's (`symmetrised`). A hub
@@ -73,6 +75,7 @@ class Ranking:
     symmetric: bool = False
     dna_fusion: float = 0.0
     sample: str = "library"
+    sample_shapes: int = 0
 
     def __post_init__(self) -> None:
         if self.calibration not in CALIBRATIONS:
@@ -87,6 +90,8 @@ class Ranking:
             raise ValueError(f"fusion must be in [0, 1]; got {self.fusion}")
         if not 0 <= self.dna_fusion <= 1 - self.fusion:
             raise ValueError(f"dna_fusion must be in [0, 1 - fusion]; got {self.dna_fusion}")
+        if self.sample_shapes < 0:
+            raise ValueError(f"sample_shapes must be >= 0 (0: every library shape); got {self.sample_shapes}")
         if self.csls_k < 1:
             raise ValueError(f"csls_k must be >= 1; got {self.csls_k}")
 

@@ -240,7 +240,7 @@ def run_evaluation(
         if "complete" in plan.kinds or ranking.calibration != "none":
             with run.timed("complete"):
                 complete = _score(run, stack, [r["descriptors"] for _, r in database], "complete shapes")
-        calibrator = _calibrator(run, stack, complete)
+        calibrator = _calibrator(run, stack, complete, [s.sha256 for s, _ in database])
         records = _partial_queries(run, database, plan, scoring, vocabulary, (db_bof, db_dna), swept, calibrator)
         if "complete" in plan.kinds:
             assert complete is not None
@@ -460,27 +460,32 @@ def _complete_queries(
 Calibrator = Callable[[np.ndarray, int], np.ndarray]
 
 
-def _calibrator(run: _Run, stack: np.ndarray, complete: np.ndarray | None) -> Calibrator | None:
+def _calibrator(
+    run: _Run, stack: np.ndarray, complete: np.ndarray | None, hashes: Sequence[str]
+) -> Calibrator | None:
     """How a query's distances are calibrated under ``run.ranking`` (`sparseshape.ranking`), None when they are
-    not: against every other library shape (``sample="library"``: the complete shapes' distances to each
-    dictionary, that dictionary's own shape and the query's source left out), or against the procedural sample
+    not: against library shapes (``sample="library"``: the complete shapes' distances to each dictionary, the
+    ``sample_shapes`` first by content hash, that dictionary's own shape and the query's source left out), or against the procedural sample
     the service scores every dictionary with at ingest (``"procedural"``, `sparseshape.calibration`)."""
     ranking = run.ranking
     if ranking.calibration == "none":
         return None
     if ranking.sample == "procedural":
         with run.timed("calibration sample"):
-            sample = calibration.calibration_sample(run.params)
+            sample = calibration.sample_for(run.params)
             shift, scale = calibration.dictionary_calibration(
                 stack, sample, run.params.sparsity, ranking.calibration
             )
         return lambda row, source: calibrate(row, shift, scale)
     assert complete is not None
+    outside = np.ones(len(complete), dtype=bool)
+    outside[calibration.library_sample(hashes, ranking.sample_shapes)] = False
 
     def against_library(row: np.ndarray, source: int) -> np.ndarray:
         sample = complete.astype(np.float64, copy=True)
         np.fill_diagonal(sample, np.nan)
         sample[source, :] = np.nan
+        sample[outside, :] = np.nan
         shift, scale = calibration_stats(sample, ranking.calibration, ranking.csls_k)
         return calibrate(row, shift, scale)
 
