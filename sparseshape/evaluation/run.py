@@ -465,19 +465,26 @@ def _calibrator(
 ) -> Calibrator | None:
     """How a query's distances are calibrated under ``run.ranking`` (`sparseshape.ranking`), None when they are
     not: against library shapes (``sample="library"``: the complete shapes' distances to each dictionary, the
-    ``sample_shapes`` first by content hash, that dictionary's own shape and the query's source left out), or against the procedural sample
-    the service scores every dictionary with at ingest (``"procedural"``, `sparseshape.calibration`)."""
+    ``sample_shapes`` first by content hash, that dictionary's own shape and the query's source left out), or
+    against the fixed procedural sample (``"procedural"``, `sparseshape.calibration`)."""
     ranking = run.ranking
     if ranking.calibration == "none":
         return None
     if ranking.sample == "procedural":
         with run.timed("calibration sample"):
-            sample = calibration.sample_for(run.params)
+            sample = calibration.calibration_sample(run.params)
             shift, scale = calibration.dictionary_calibration(
                 stack, sample, run.params.sparsity, ranking.calibration
             )
         return lambda row, source: calibrate(row, shift, scale)
     assert complete is not None
+    return library_calibrator(complete, hashes, ranking)
+
+
+def library_calibrator(complete: np.ndarray, hashes: Sequence[str], ranking: Ranking) -> Calibrator:
+    """Calibration against library shapes: the complete shapes' distances to each dictionary (``complete[i, j]``:
+    shape i's descriptors under dictionary j), only the ``ranking.sample_shapes`` first by content hash
+    (`sparseshape.calibration.library_sample`), each dictionary's own shape and the query's source left out."""
     outside = np.ones(len(complete), dtype=bool)
     outside[calibration.library_sample(hashes, ranking.sample_shapes)] = False
 

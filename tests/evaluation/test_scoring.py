@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from sparseshape.evaluation.run import _calibrated
+from sparseshape.evaluation.run import library_calibrator
 from sparseshape.evaluation.scoring import Scoring
 from sparseshape.ranking import Ranking, trimmed_mean
 from sparseshape.similarity import reconstruction_errors, score_many
@@ -30,10 +30,25 @@ def test_calibration_leaves_out_the_source_and_each_dictionarys_own_shape():
     complete = rng.uniform(0.1, 1.0, size=(6, 6))
     row = rng.uniform(0.1, 1.0, size=6)
     ranking = Ranking(calibration="znorm", scope="all")
-    before = _calibrated(row, complete, 2, ranking)
+    hashes = [f"{i:02x}" for i in range(6)]
+    before = library_calibrator(complete, hashes, ranking)(row, 2)
     changed = complete.copy()
     changed[2, :] = 100.0  # the source's own distances
     np.fill_diagonal(changed, 100.0)  # each dictionary to its own shape
-    np.testing.assert_array_equal(_calibrated(row, changed, 2, ranking), before)
+    np.testing.assert_array_equal(library_calibrator(changed, hashes, ranking)(row, 2), before)
     changed[3, 0] = 100.0  # any other shape's distance counts
-    assert _calibrated(row, changed, 2, ranking)[0] != before[0]
+    assert library_calibrator(changed, hashes, ranking)(row, 2)[0] != before[0]
+
+
+def test_a_library_sample_of_n_shapes_counts_only_the_n_first_by_hash():
+    rng = np.random.default_rng(3)
+    complete = rng.uniform(0.1, 1.0, size=(6, 6))
+    row = rng.uniform(0.1, 1.0, size=6)
+    hashes = ["e", "a", "f", "b", "d", "c"]  # by hash: 1, 3, 5 first
+    ranking = Ranking(calibration="znorm", sample_shapes=3)
+    before = library_calibrator(complete, hashes, ranking)(row, 0)
+    changed = complete.copy()
+    changed[[2, 4], :] = 100.0  # outside the sample
+    np.testing.assert_array_equal(library_calibrator(changed, hashes, ranking)(row, 0), before)
+    changed[5, 0] = 100.0  # inside it
+    assert library_calibrator(changed, hashes, ranking)(row, 0)[0] != before[0]
