@@ -88,6 +88,13 @@ class Params:
         `describe_query` and `sparseshape.pieces`). 0.02 is the value to measure first: a piece weighs in the
         mean of eq. 9 about as its share of the vertices, so one under 2 % moves a score by little, and at that
         size it is mostly a sliver between holes. Whether the presets use pieces is not decided yet.
+    max_descriptors : int or None
+        Describe each shape and each query by at most this many descriptors, at vertices spread evenly over the
+        surface (farthest-point sampling, `sparseshape.sampling.farthest_point_subset`); None (the paper, and
+        the behaviour from before the field): every usable vertex. The mean of eq. 9 and K-SVD's training are
+        means over descriptors, so with every vertex a densely meshed region outweighs a coarse one of the same
+        area; an even subset weighs the surface about evenly, whatever the meshing. The spectrum is still
+        computed on the whole mesh. A caller's own ``describe_query(max_descriptors=...)`` bound applies too.
     """
 
     preset: str = "paper"
@@ -107,6 +114,7 @@ class Params:
     coding: str = "greedy"
     cap_holes: bool = False
     min_piece_share: float | None = None
+    max_descriptors: int | None = None
 
     def __post_init__(self) -> None:
         checks = [
@@ -125,6 +133,8 @@ class Params:
             (self.coding in ("greedy", "exact"), "coding must be 'greedy' or 'exact'"),
             (self.min_piece_share is None or 0 < self.min_piece_share <= 1,
              "min_piece_share must be None or in (0, 1]"),
+            (self.max_descriptors is None or self.max_descriptors >= self.n_atoms,
+             "max_descriptors must be None or at least n_atoms"),
         ]
         for ok, message in checks:
             if not ok:
@@ -266,9 +276,10 @@ def describe_query(
 
     ``max_descriptors`` (default None: all) keeps at most that many descriptors, a deterministic, spatially even
     subset of the usable vertices (:func:`sparseshape.sampling.farthest_point_subset`), to bound the scoring time
-    of very large queries. It is a property of the query, not of the method: not a `Params` field, so it never
-    changes ``params_version`` (stored shapes stay valid). Never fewer than ``params.n_atoms``; the spectrum is
-    still computed on the whole mesh.
+    of very large queries. This argument is a property of the query, not of the method, so it never changes
+    ``params_version`` (stored shapes stay valid); `Params.max_descriptors` is the method's own bound, for stored
+    shapes and queries alike. Never fewer than ``params.n_atoms``; the spectrum is still computed on the whole
+    mesh.
 
     A mesh in several connected pieces (``clean_mesh(keep="pieces")``) is described piece by piece
     (`sparseshape.pieces`): the largest piece always, every other one only when ``params.min_piece_share`` is set,
@@ -278,10 +289,13 @@ def describe_query(
     the rows are pooled in piece order (largest first), ``kept_vertices`` index the whole mesh, ``eigenvalues``
     are the largest piece's, ``pieces`` records every piece, and the ``pieces`` timing is the split. The
     ``n_atoms`` bound and ``max_descriptors`` apply to the pooled descriptors. A connected mesh is described as
-    before pieces existed: the same bytes and the same timings.
+    before pieces existed: the same bytes and the same timings. ``params.max_descriptors``, when set, bounds the
+    descriptors as ``max_descriptors`` does (the smaller of the two applies).
     """
     params = params or Params()
     started = time.perf_counter()
+    bounds = [b for b in (max_descriptors, params.max_descriptors) if b is not None]
+    max_descriptors = min(bounds) if bounds else None
     pieces = split_pieces(mesh)
     if len(pieces) == 1:
         return _describe_connected(mesh, params, max_descriptors)

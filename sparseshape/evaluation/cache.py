@@ -46,6 +46,7 @@ DESCRIPTOR_FIELDS = (
     "laplacian",
     "cap_holes",
     "min_piece_share",
+    "max_descriptors",
 )
 # What only K-SVD (`pipeline.learn_dictionary`) or scoring reads. n_atoms is also describe_query's lower bound on
 # usable descriptors; the evaluation applies that bound itself to cached descriptors (`tasks.enough_descriptors`).

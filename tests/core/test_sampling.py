@@ -86,3 +86,26 @@ def test_describe_query_budget_keeps_an_even_subset_and_leaves_params_alone():
     assert small.params_version == full.params_version == params.version
     same = describe_query(mesh, params, max_descriptors=10_000)
     np.testing.assert_array_equal(same.descriptors, full.descriptors)
+
+
+def test_params_max_descriptors_bounds_stored_shapes_and_queries_alike():
+    from dataclasses import replace
+
+    from sparseshape import describe
+
+    sphere = trimesh.creation.icosphere(subdivisions=3)
+    mesh = clean_mesh(sphere.vertices, sphere.faces)
+    params = Params(max_iter=3)
+    bounded = replace(params, max_descriptors=120)
+    assert bounded.version != params.version  # it changes results; at None it is the paper's, unversioned
+    assert replace(params, max_descriptors=None).version == params.version
+    query = describe_query(mesh, bounded)
+    by_argument = describe_query(mesh, params, max_descriptors=120)
+    np.testing.assert_array_equal(query.kept_vertices, by_argument.kept_vertices)
+    np.testing.assert_array_equal(query.descriptors, by_argument.descriptors)
+    stored = describe(mesh, bounded)
+    assert stored.n_descriptors == 120 and stored.dictionary is not None
+    np.testing.assert_array_equal(stored.kept_vertices, query.kept_vertices)
+    assert describe_query(mesh, bounded, max_descriptors=50).n_descriptors == 50  # the smaller bound applies
+    with pytest.raises(ValueError, match="max_descriptors"):
+        Params(max_descriptors=5)  # fewer than n_atoms
