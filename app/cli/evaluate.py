@@ -157,8 +157,10 @@ def evaluate(
 def _with_overrides(params: Any, assignments: list[str], option: str = "--set") -> Any:
     """``params`` (a dataclass) with each ``FIELD=VALUE`` applied, the value parsed as the field's current type."""
     from dataclasses import fields, replace
+    from typing import get_args, get_type_hints
 
     known = {f.name for f in fields(params)} - {"preset"}
+    hints = get_type_hints(type(params))
     changes: dict[str, Any] = {}
     for assignment in assignments:
         field_name, sep, text = assignment.partition("=")
@@ -166,7 +168,10 @@ def _with_overrides(params: Any, assignments: list[str], option: str = "--set") 
             raise typer.BadParameter(
                 f"{assignment!r}: expected FIELD=VALUE with FIELD one of {', '.join(sorted(known))}", param_hint=option
             )
-        changes[field_name] = _parse_value(text, getattr(params, field_name), field_name, option)
+        current = getattr(params, field_name)
+        if current is None and int in get_args(hints[field_name]):  # an `int | None` field at None
+            current = 0
+        changes[field_name] = _parse_value(text, current, field_name, option)
     if not changes:
         return params
     try:

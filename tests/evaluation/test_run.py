@@ -260,3 +260,13 @@ def test_without_min_piece_share_a_query_in_pieces_is_described_as_its_largest_p
     pieces = tasks.describe_query(cut.query_mesh(keep="pieces"), FAST)
     largest = tasks.describe_query(cut.query_mesh(keep="largest"), FAST)
     np.testing.assert_array_equal(pieces.descriptors, largest.descriptors)
+
+
+def test_set_parses_a_none_defaulted_field_as_its_declared_type():
+    pytest.importorskip("typer")
+    from app.cli.evaluate import _with_overrides
+
+    params = _with_overrides(Params(), ["max_descriptors=1000", "min_piece_share=0.02"])
+    assert params.max_descriptors == 1000 and isinstance(params.max_descriptors, int)  # farthest_point_subset needs int
+    assert params.min_piece_share == 0.02
+    assert _with_overrides(params, ["max_descriptors=none"]).max_descriptors is None
