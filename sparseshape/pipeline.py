@@ -33,6 +33,7 @@ UNVERSIONED_AT = {
     "ksvd_replacement": "unused+duplicates",
     "min_piece_share": None,
     "signature": "ihks",
+    "max_descriptors": None,
 }
 
 

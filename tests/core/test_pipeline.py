@@ -191,3 +191,12 @@ def test_robust_preset_differs_from_paper_only_where_documented():
     assert robust.signature == "sihks" and paper.signature == "ihks"
     assert replace(robust, preset="paper", cap_holes=False, max_iter=paper.max_iter, signature=paper.signature,
                    ksvd_coding=paper.ksvd_coding, ksvd_replacement=paper.ksvd_replacement) == paper
+
+
+def test_preset_versions_are_pinned():
+    # A stored dictionary is valid only under its version: a new Params field that moves these (say, one missing
+    # from UNVERSIONED_AT) makes every deployment reindex. Change the pins only together with a deliberate change.
+    from sparseshape import PRESETS
+
+    assert PRESETS["paper"].version == "r1-a37016c47096"
+    assert PRESETS["robust"].version == "r1-d5501a18385b"
