@@ -8,7 +8,7 @@ import numpy as np
 from sparseshape.errors import SpectrumError
 
 LN10 = float(np.log(10.0))
-SIGNATURES = ("ihks", "sihks")
+SIGNATURES = ("ihks", "sihks", "sihks+ihks")
 
 
 def hks(eigenvalues: np.ndarray, eigenvectors: np.ndarray, times: np.ndarray) -> np.ndarray:

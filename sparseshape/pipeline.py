@@ -11,7 +11,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 import numpy as np
 
 from sparseshape.capping import cap_holes
-from sparseshape.descriptors import SIGNATURES, ihks, sihks
+from sparseshape.descriptors import SIGNATURES, ihks, sihks, unit_rows
 from sparseshape.errors import InvalidMeshError, SpectrumError
 from sparseshape.mesh import Mesh, grow_mask
 from sparseshape.pieces import Piece, PieceInfo, split_pieces, unused_reason
@@ -49,10 +49,11 @@ class Params:
         Laplace-Beltrami eigenpairs used for the HKS (paper: 100).
     n_times : int
         Dimension of an I-HKS descriptor (paper: 10).
-    signature : {"ihks", "sihks"}
+    signature : {"ihks", "sihks", "sihks+ihks"}
         The local descriptor: "ihks" (paper) the HKS at ``n_times`` adaptive times, or "sihks" the scale-invariant
         HKS (`sparseshape.descriptors.sihks`: Fourier magnitudes of the log-HKS slope over a fixed log-time grid,
-        ``n_times`` of them), which ignores `time_window`.
+        ``n_times`` of them), which ignores `time_window`, or "sihks+ihks" both side by side (``2 * n_times``
+        values, each half weighing the same; the I-HKS half reads `time_window`).
     time_window : float
         Share of ``[t_min, t_max]`` the times span (paper: 1/10).
     boundary_rings : int
@@ -222,9 +223,14 @@ class ShapeDescription:
 
 
 def local_descriptors(eigenvalues: np.ndarray, eigenvectors: np.ndarray, params: Params) -> np.ndarray:
-    """Every vertex's descriptor ``(n_vertices, n_times)`` from its spectrum: `Params.signature`'s choice."""
+    """Every vertex's descriptor ``(n_vertices, n_times)`` (``2 * n_times`` for "sihks+ihks") from its spectrum:
+    `Params.signature`'s choice."""
     if params.signature == "sihks":
         return sihks(eigenvalues, eigenvectors, params.n_times)
+    if params.signature == "sihks+ihks":  # both halves unit rows, so each weighs the same in the distance
+        both = (sihks(eigenvalues, eigenvectors, params.n_times), ihks(eigenvalues, eigenvectors, params.n_times,
+                                                                        params.time_window))
+        return unit_rows(np.hstack(both))
     return ihks(eigenvalues, eigenvectors, params.n_times, params.time_window)
 
 

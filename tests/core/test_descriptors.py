@@ -105,3 +105,16 @@ def test_sihks_needs_enough_frequencies(bumpy):
     values, vectors = spectrum_of(*bumpy)
     with pytest.raises(ValueError, match="n_times"):
         sihks(values, vectors, n_times=500)
+
+
+def test_sihks_and_ihks_side_by_side_weigh_the_same(bumpy):
+    from sparseshape.pipeline import Params, local_descriptors
+
+    values, vectors = spectrum_of(*bumpy)
+    params = Params(signature="sihks+ihks", time_window=0.4)
+    both = local_descriptors(values, vectors, params)
+    assert both.shape == (len(bumpy[0]), 20)
+    np.testing.assert_allclose(np.linalg.norm(both, axis=1), 1.0, rtol=1e-12)
+    # each half is its signature scaled by 1/sqrt(2): neither dominates the distance
+    np.testing.assert_allclose(both[:, :10] * np.sqrt(2), sihks(values, vectors, 10), atol=1e-12)
+    np.testing.assert_allclose(both[:, 10:] * np.sqrt(2), ihks(values, vectors, 10, 0.4), atol=1e-12)
