@@ -487,12 +487,13 @@ def library_calibrator(complete: np.ndarray, hashes: Sequence[str], ranking: Ran
     (`sparseshape.calibration.library_sample`), each dictionary's own shape and the query's source left out."""
     outside = np.ones(len(complete), dtype=bool)
     outside[calibration.library_sample(hashes, ranking.sample_shapes)] = False
+    masked = complete.astype(np.float64, copy=True)  # what every query's sample leaves out, once
+    np.fill_diagonal(masked, np.nan)
+    masked[outside, :] = np.nan
 
     def against_library(row: np.ndarray, source: int) -> np.ndarray:
-        sample = complete.astype(np.float64, copy=True)
-        np.fill_diagonal(sample, np.nan)
+        sample = masked.copy()
         sample[source, :] = np.nan
-        sample[outside, :] = np.nan
         shift, scale = calibration_stats(sample, ranking.calibration, ranking.csls_k)
         return calibrate(row, shift, scale)
 

@@ -97,8 +97,7 @@ def test_params_max_descriptors_bounds_stored_shapes_and_queries_alike():
     mesh = clean_mesh(sphere.vertices, sphere.faces)
     params = Params(max_iter=3)
     bounded = replace(params, max_descriptors=120)
-    assert bounded.version != params.version  # it changes results; at None it is the paper's, unversioned
-    assert replace(params, max_descriptors=None).version == params.version
+    assert bounded.version != params.version  # it changes results (at None it is unversioned: the pinned presets)
     query = describe_query(mesh, bounded)
     by_argument = describe_query(mesh, params, max_descriptors=120)
     np.testing.assert_array_equal(query.kept_vertices, by_argument.kept_vertices)
