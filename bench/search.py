@@ -1,7 +1,7 @@
 """`python -m bench.search`: latency, throughput and memory of `score_many` (one query against many dictionaries).
 
 Dictionaries are synthetic but realistic: K-SVD dictionaries learned from real descriptors of `--preset` (the
-service's `robust` by default, the scale-invariant HKS; `paper`: I-HKS) of procedural meshes from
+service's `robust` by default, the projected sihks + I-HKS pair; `paper`: I-HKS) of procedural meshes from
 `bench.meshes` (plus `../shared/data/sumner_poses` meshes when present), each copied many times with Gaussian
 perturbation and its columns re-normalised. Query descriptors are real descriptors of the same meshes (tiled).
 

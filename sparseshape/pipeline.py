@@ -179,10 +179,13 @@ PRESETS: dict[str, Params] = {
     # the first fifth: pooled partial Top-3 +1.8 [+0.6, +2.9] (watertight07 +2.0 [+0.7, +3.2], sumner_poses +0.0
     # [-2.4, +2.4]), complete FT +0.005 [+0.001, +0.008]; over four tenths: +1.5 [+0.3, +2.6]. Then the
     # scale-invariant HKS instead of I-HKS (no window; measured against the window of 0.4): holes Top-3 +2.4
-    # [+0.4, +4.3] pooled, cuts +0.1 [-2.1, +2.2], complete FT +0.015 [+0.009, +0.022]. Each change changed its
-    # version (r1-5e5677548244 -> r1-a43341858290 -> r1-806f7e61eba9 -> r1-be9c309a53f9 -> r1-5955440e9ca7 ->
-    # this one): stored shapes need `sparseshape reindex`.
-    "robust": Params(preset="robust", cap_holes=True, max_iter=50, signature="sihks"),
+    # [+0.4, +4.3] pooled, cuts +0.1 [-2.1, +2.2], complete FT +0.015 [+0.009, +0.022]. Then that signature
+    # beside I-HKS (window 0.4), projected on the shipped 10-d basis (`sihks+ihks/10`: today's width, so today's
+    # cost per pair), with three draws of queries: pooled partial Top-3 +1.1 [+0.0, +2.2], +1.8 [+0.7, +2.9] and
+    # +1.3 [+0.3, +2.4] points, Top-1 +3.6 / +4.4 / +5.5; sumner_poses +0.0 / -1.4 / -0.4, never worse beyond
+    # the interval. Each change changed its version (r1-5e5677548244 -> r1-a43341858290 -> r1-806f7e61eba9 ->
+    # r1-be9c309a53f9 -> r1-5955440e9ca7 -> r1-d5501a18385b -> this one): stored shapes need `sparseshape reindex`.
+    "robust": Params(preset="robust", cap_holes=True, max_iter=50, signature="sihks+ihks/10", time_window=0.4),
 }
 
 

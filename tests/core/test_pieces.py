@@ -169,6 +169,7 @@ def test_min_piece_share_is_checked_and_versioned_only_when_set():
         assert replace(preset, min_piece_share=0.05).version != replace(preset, min_piece_share=0.02).version
     # robust's version from before the field existed (robust's own parameters are asserted in test_pipeline)
     old_robust = replace(
-        PRESETS["robust"], ksvd_coding="keep-better", ksvd_replacement="unused+duplicates", signature="ihks"
+        PRESETS["robust"], ksvd_coding="keep-better", ksvd_replacement="unused+duplicates", signature="ihks",
+        time_window=0.1,
     )
     assert old_robust.version == "r1-5e5677548244"

@@ -89,12 +89,15 @@ def test_the_old_ksvd_variant_keeps_the_version_it_had_before_the_fields_existed
     near-duplicate replacement of issue 8 still hash to the version robust had before issue 13, and the preset's
     change of coding gave it a new one (its stored shapes are re-described by `sparseshape reindex`)."""
     old_robust = replace(
-        PRESETS["robust"], ksvd_coding="keep-better", ksvd_replacement="unused+duplicates", signature="ihks"
+        PRESETS["robust"], ksvd_coding="keep-better", ksvd_replacement="unused+duplicates", signature="ihks",
+        time_window=0.1,
     )
     assert old_robust.version == "r1-5e5677548244"
-    ihks_robust = replace(PRESETS["robust"], signature="ihks")
+    ihks_robust = replace(PRESETS["robust"], signature="ihks", time_window=0.1)
     assert ihks_robust.version == "r1-a43341858290"  # robust before its window
     assert replace(ihks_robust, time_window=0.4).version == "r1-5955440e9ca7"  # robust before the scale-invariant HKS
+    sihks_robust = replace(PRESETS["robust"], signature="sihks", time_window=0.1)
+    assert sihks_robust.version == "r1-d5501a18385b"  # robust before the projected pair
     assert PRESETS["robust"].version != old_robust.version
     variants = {replace(Params(), ksvd_coding=c, ksvd_replacement=r).version
                 for c in KSVD_CODINGS for r in KSVD_REPLACEMENTS}
@@ -195,9 +198,11 @@ def test_robust_preset_differs_from_paper_only_where_documented():
     robust, paper = PRESETS["robust"], PRESETS["paper"]
     assert robust.version != paper.version
     assert (robust.ksvd_coding, robust.ksvd_replacement) == ("greedy", "unused")
-    assert robust.signature == "sihks" and paper.signature == "ihks"
+    assert robust.signature == "sihks+ihks/10" and paper.signature == "ihks"
+    assert (robust.time_window, paper.time_window) == (0.4, 0.1)
     assert replace(robust, preset="paper", cap_holes=False, max_iter=paper.max_iter, signature=paper.signature,
-                   ksvd_coding=paper.ksvd_coding, ksvd_replacement=paper.ksvd_replacement) == paper
+                   time_window=paper.time_window, ksvd_coding=paper.ksvd_coding,
+                   ksvd_replacement=paper.ksvd_replacement) == paper
 
 
 def test_preset_versions_are_pinned():
@@ -206,4 +211,4 @@ def test_preset_versions_are_pinned():
     from sparseshape import PRESETS
 
     assert PRESETS["paper"].version == "r1-a37016c47096"
-    assert PRESETS["robust"].version == "r1-d5501a18385b"
+    assert PRESETS["robust"].version == "r1-38f6b707f7b1"
