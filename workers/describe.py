@@ -81,7 +81,9 @@ def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
 
 def global_features_or_none(mesh: Mesh, description: ShapeDescription, params: Params) -> GlobalFeatures | None:
     """The shape's HKS bag-of-features and Shape-DNA (`sparseshape.bof`) when its preset's ranking fuses complete
-    queries and it has no boundary (only such queries are fused); otherwise None, and it ranks by eq. 9 alone.
+    queries; otherwise None. A stored shape with a boundary (an open scan) gets them too: only the *query* decides
+    whether a ranking is fused, and one stored shape without them turns the fusion off for every complete query
+    (`app.services.search`), as the evaluation, which describes every library shape, never does.
 
     A second eigen solve next to describe's (``describe`` does not return its eigenpairs). A spectrum that fails
     here stores neither rather than failing a shape whose description succeeded.
@@ -90,7 +92,7 @@ def global_features_or_none(mesh: Mesh, description: ShapeDescription, params: P
     from sparseshape.bof import global_descriptors
     from sparseshape.ranking import PRESET_RANKINGS
 
-    if description.boundary_vertices_excluded or not PRESET_RANKINGS[params.preset].fuses(has_boundary=False):
+    if not PRESET_RANKINGS[params.preset].fuses(has_boundary=False):
         return None
     try:
         return global_descriptors(mesh, params.laplacian)

@@ -194,12 +194,12 @@ def reindex(
         statuses.append(ShapeStatus.FAILED)
     stale = or_(Shape.params_version.is_(None), Shape.params_version != target)
     ranking = PRESET_RANKINGS[preset or settings.preset]
-    if ranking.fuses(has_boundary=False):  # complete shapes stored without a global descriptor it fuses with
+    if ranking.fuses(has_boundary=False):  # shapes stored without a global descriptor complete queries fuse with
         missing: ColumnElement[bool] = Dictionary.bof.is_(None)
         if ranking.dna_fusion > 0:
             missing = or_(missing, Dictionary.shape_dna.is_(None))
         no_global = select(Dictionary.shape_id).where(Dictionary.params_version == target, missing)
-        stale = or_(stale, (Shape.boundary_vertices_excluded == 0) & Shape.id.in_(no_global))
+        stale = or_(stale, Shape.id.in_(no_global))  # open ones too: any stored shape is a candidate
     with transaction(writer) as session:
         ids = list(session.scalars(select(Shape.id).where(stale, Shape.status.in_(statuses)).order_by(Shape.id)))
         jobs, queued = [], 0

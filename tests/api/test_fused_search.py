@@ -42,10 +42,16 @@ def test_complete_queries_are_fused_and_partial_ones_raw(make_settings, live_ser
             response = service.upload(mesh_bytes(kind, variant), f"{kind}{variant}.off", label=kind)
             assert response.status_code == 202, response.text
             ids.append(response.json()["id"])
+    # an open stored shape (a scan with a hole): a candidate of complete queries like any other, so it has its
+    # global descriptors too; without them no complete query would be fused
+    response = service.upload(_with_a_hole("sphere", 3), "open-sphere.off", label="sphere")
+    assert response.status_code == 202, response.text
+    ids.append(response.json()["id"])
     service.wait_status(ids, "ready", timeout=180)
+    assert service.client.get(f"/v1/shapes/{ids[-1]}").json()["boundary_vertices_excluded"] > 0
     engine = sa.create_engine(settings.resolved_database_url)
     stored, dnas = _stored(engine, "bof"), _stored(engine, "shape_dna")
-    assert all(stored[i] is not None and stored[i].shape == (64,) for i in ids)  # closed shapes: all have one
+    assert all(stored[i] is not None and stored[i].shape == (64,) for i in ids)  # open or closed: all have one
     assert all(dnas[i] is not None and dnas[i].shape == (N_SHAPE_DNA,) for i in ids)
     ranking = PRESET_RANKINGS["robust"]
     assert ranking.fusion > 0 and ranking.dna_fusion > 0

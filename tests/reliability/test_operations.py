@@ -140,7 +140,7 @@ def test_reindex_redescribes_other_params_versions_and_resumes(make_settings, ba
 
 
 @pytest.mark.parametrize("backend", ["sqlite"])
-def test_reindex_also_redescribes_complete_shapes_stored_without_a_global_descriptor(make_settings, backend):
+def test_reindex_also_redescribes_shapes_stored_without_a_global_descriptor(make_settings, backend):
     import numpy as np
 
     settings = make_settings(backend)  # robust: complete queries are fused with the histogram and Shape-DNA
@@ -160,9 +160,9 @@ def test_reindex_also_redescribes_complete_shapes_stored_without_a_global_descri
             ShapeRepository(session).put_dictionary(
                 shape.id, target, np.zeros((10, 12)), 0.0, bof=bof, shape_dna=shape_dna
             )
-    # the complete shapes without a histogram or without Shape-DNA: the one with both is current, the partial one
-    # is never fused
-    assert "2 shape(s) to re-describe, 2 job(s) queued now" in _cli(settings, "reindex", "--no-wait").stdout
+    # every shape without a histogram or without Shape-DNA, the open one (boundary 12) too: it is a candidate of
+    # complete queries like any other; the one with both is current
+    assert "3 shape(s) to re-describe, 3 job(s) queued now" in _cli(settings, "reindex", "--no-wait").stdout
     engine.dispose()
 
 
