@@ -163,9 +163,9 @@ def reindex(
     timeout_s: Annotated[float, typer.Option(help="give up waiting after this long")] = 24 * 3600.0,
 ) -> None:
     """Queue describe jobs for shapes whose params_version differs from the target, and wait for them. Under a
-    preset that fuses complete queries, also for complete shapes at the target stored without a bag-of-features
-    or a Shape-DNA (described before they existed): until then a complete query is ranked by eq. 9 alone, or
-    fused with the bag-of-features alone.
+    preset that fuses complete queries, also for shapes at the target stored without a bag-of-features or a
+    Shape-DNA (described before they existed, or open shapes described by an earlier version, which stored none
+    for them): until then a complete query is ranked by eq. 9 alone, or fused with the bag-of-features alone.
 
     Resumable: a rerun skips shapes already at the target and waits on jobs already queued. The workers
     describe with their own SPARSESHAPE_PRESET, which must be the target; the API serves only dictionaries of
