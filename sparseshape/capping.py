@@ -3,6 +3,12 @@
 A cut changes the Laplace-Beltrami spectrum of the whole shape, and so every HKS value, not only those near the cut.
 Capping each boundary loop with a smooth membrane makes the surface closed again, so the spectrum of a partial shape
 is closer to that of its complete version. The cap's own vertices never contribute descriptors.
+
+Two fairings of the cap (``FAIRINGS``): ``"membrane"`` relaxes the rings towards a flat, minimal-area disc;
+``"biharmonic"`` solves for the cap that minimises a discrete thin-plate energy with the loop *and the ring of
+surface next to it* fixed (the fairing step of Liepa, "Filling holes in meshes", SGP 2003), so the cap continues
+the surface's slope across the loop: a dome where a sphere lost a patch, a rounded tip where a limb was cut. Its
+area and intrinsic distances are then closer to the missing part's than a flat disc's.
 """
 
 from __future__ import annotations
@@ -11,7 +17,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sparseshape.mesh import boundary_edges
+import scipy.sparse as sp
+from scipy.sparse.linalg import spsolve
+
+from sparseshape.mesh import boundary_edges, vertex_adjacency
+
+FAIRINGS = ("membrane", "biharmonic")
 
 
 @dataclass(frozen=True, eq=False)
@@ -101,26 +112,36 @@ def _split_at_repeats(walk: list[int]) -> list[np.ndarray]:
     return loops
 
 
-def cap_holes(vertices: np.ndarray, faces: np.ndarray, smoothing_iterations: int = 30) -> CappedMesh:
-    """Close every boundary loop with a smooth membrane of concentric rings.
+def cap_holes(
+    vertices: np.ndarray, faces: np.ndarray, smoothing_iterations: int = 30, fairing: str = "membrane"
+) -> CappedMesh:
+    """Close every boundary loop with a smooth cap of concentric rings.
 
     Each loop gets rings of new vertices spaced about one boundary edge length apart, shrinking towards the loop's
-    centroid, joined by triangle strips and a final fan. The inner vertices are then relaxed by umbrella
-    (Laplacian) smoothing with the loop fixed, which approximates a minimal, membrane-like surface rather than the
-    flat cone of a single fan. Triangle loops get one triangle. Cap faces are oriented consistently with the face
-    next to each boundary edge.
+    centroid, joined by triangle strips and a final fan. Triangle loops get one triangle. Cap faces are oriented
+    consistently with the face next to each boundary edge. Then the inner vertices are placed by the fairing:
+
+    - ``"membrane"``: umbrella (Laplacian) smoothing with the loop fixed, ``smoothing_iterations`` sweeps, which
+      approximates a minimal, membrane-like surface rather than the flat cone of a single fan;
+    - ``"biharmonic"``: the exact solution of ``L^2 x = 0`` at the inner vertices (``L`` the umbrella operator of
+      the capped mesh), with every other vertex fixed. ``L^2`` at an inner vertex reaches two edges out, so the
+      loop and the surface ring next to it are its boundary condition: the cap meets the surface without a crease
+      (C1, Liepa 2003). ``smoothing_iterations`` is not used.
 
     Parameters
     ----------
     vertices : ndarray of shape (n_vertices, 3)
     faces : ndarray of shape (n_faces, 3)
     smoothing_iterations : int
-        Umbrella-smoothing sweeps over the cap's inner vertices (0: keep the straight rings).
+        Umbrella-smoothing sweeps over the cap's inner vertices for ``"membrane"`` (0: keep the straight rings).
+    fairing : {"membrane", "biharmonic"}
 
     Returns
     -------
     CappedMesh
     """
+    if fairing not in FAIRINGS:
+        raise ValueError(f"fairing must be one of {FAIRINGS}, not {fairing!r}")
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
     loops = boundary_loops(faces)
@@ -138,8 +159,11 @@ def cap_holes(vertices: np.ndarray, faces: np.ndarray, smoothing_iterations: int
         next_index += len(ring_vertices)
     all_vertices = np.concatenate(new_vertices)
     all_faces = np.concatenate(new_faces)
-    for inner, cap_faces in cap_blocks:
-        _smooth(all_vertices, cap_faces, inner, smoothing_iterations)
+    if fairing == "biharmonic":
+        _fair_biharmonic(all_vertices, all_faces, first_inner=len(vertices))
+    else:
+        for inner, cap_faces in cap_blocks:
+            _smooth(all_vertices, cap_faces, inner, smoothing_iterations)
     return CappedMesh(vertices=all_vertices, faces=all_faces, n_original_vertices=len(vertices), loops=loops)
 
 
@@ -205,3 +229,22 @@ def _smooth(vertices: np.ndarray, cap_faces: np.ndarray, inner: np.ndarray, iter
         np.add.at(sums, sums_index[sums_index >= 0], vertices[edges[sums_index >= 0, 1]])
         np.add.at(sums, other_index[other_index >= 0], vertices[edges[other_index >= 0, 0]])
         vertices[inner] = sums / np.maximum(degree, 1)[:, None]
+
+
+def _fair_biharmonic(vertices: np.ndarray, faces: np.ndarray, first_inner: int) -> None:
+    """Move the vertices from ``first_inner`` on (every cap's inner vertices) to the solution of ``L^2 x = 0``.
+
+    ``L = D^-1 A - I`` is the umbrella operator of the whole capped mesh; only rows of inner vertices are solved,
+    so the original surface stays where it is and enters as the boundary condition. Each cap's inner vertices
+    are connected to its loop, so every block of the system is anchored and the system is non-singular.
+    """
+    n = len(vertices)
+    if first_inner >= n:
+        return
+    adjacency = (vertex_adjacency(faces, n) != 0).astype(np.float64)
+    degree = np.asarray(adjacency.sum(axis=1)).ravel()
+    umbrella = sp.diags(1.0 / np.maximum(degree, 1.0)) @ adjacency - sp.identity(n, format="csr")
+    rows = (umbrella[first_inner:] @ umbrella).tocsc()
+    unknown, known = rows[:, first_inner:], rows[:, :first_inner]
+    solution = spsolve(unknown.tocsc(), -(known @ vertices[:first_inner]))
+    vertices[first_inner:] = np.asarray(solution).reshape(-1, 3)

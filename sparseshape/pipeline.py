@@ -10,7 +10,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
 
-from sparseshape.capping import cap_holes
+from sparseshape.capping import FAIRINGS, cap_holes
 from sparseshape.descriptors import SIGNATURES, ihks, pair_basis, sihks, unit_rows
 from sparseshape.errors import InvalidMeshError, SpectrumError
 from sparseshape.mesh import Mesh, grow_mask
@@ -34,6 +34,7 @@ UNVERSIONED_AT = {
     "min_piece_share": None,
     "signature": "ihks",
     "max_descriptors": None,
+    "cap_fairing": "membrane",
 }
 
 
@@ -84,6 +85,11 @@ class Params:
     cap_holes : bool
         Close boundary loops with a smooth cap before computing the spectrum (not in the paper; see
         `sparseshape.capping`). The caps' vertices never contribute descriptors.
+    cap_fairing : {"membrane", "biharmonic"}
+        How a cap's inner vertices are placed (`sparseshape.capping.cap_holes`): "membrane" (the behaviour from
+        before the field) relaxes them towards a flat, minimal-area disc; "biharmonic" solves the thin-plate
+        equation with the loop and the surface ring next to it fixed, so the cap continues the surface's slope (a
+        dome, a rounded tip) and its area is closer to the missing part's. Read only when `cap_holes` is set.
     min_piece_share : float in (0, 1], or None
         A query in several connected pieces (not in the paper, which assumes one): None (default, the behaviour
         from before the field) describes its largest piece only; a share describes, beside the largest, every
@@ -116,6 +122,7 @@ class Params:
     laplacian: str = "robust"
     coding: str = "greedy"
     cap_holes: bool = False
+    cap_fairing: str = "membrane"
     min_piece_share: float | None = None
     max_descriptors: int | None = None
 
@@ -137,6 +144,7 @@ class Params:
             (self.coding in ("greedy", "exact"), "coding must be 'greedy' or 'exact'"),
             (self.min_piece_share is None or 0 < self.min_piece_share <= 1,
              "min_piece_share must be None or in (0, 1]"),
+            (self.cap_fairing in FAIRINGS, f"cap_fairing must be one of {FAIRINGS}"),
             (self.max_descriptors is None or self.max_descriptors >= self.n_atoms,
              "max_descriptors must be None or at least n_atoms"),
         ]
@@ -445,7 +453,7 @@ def _spectral_descriptors(mesh: Mesh, params: Params) -> _Spectral:
     vertices, faces = mesh.vertices, mesh.faces
     if params.cap_holes and mesh.boundary_vertices.any():
         started = time.perf_counter()
-        capped = cap_holes(vertices, faces)
+        capped = cap_holes(vertices, faces, fairing=params.cap_fairing)
         vertices, faces = capped.vertices, capped.faces
         timings["capping"] = time.perf_counter() - started
     started = time.perf_counter()

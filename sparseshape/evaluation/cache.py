@@ -45,6 +45,7 @@ DESCRIPTOR_FIELDS = (
     "boundary_rings",
     "laplacian",
     "cap_holes",
+    "cap_fairing",
     "min_piece_share",
     "max_descriptors",
 )
