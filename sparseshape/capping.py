@@ -16,11 +16,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
 import scipy.sparse as sp
 from scipy.sparse.linalg import spsolve
 
-from sparseshape.mesh import boundary_edges, vertex_adjacency
+from sparseshape.mesh import boundary_edges
 
 FAIRINGS = ("membrane", "biharmonic")
 
@@ -231,20 +230,35 @@ def _smooth(vertices: np.ndarray, cap_faces: np.ndarray, inner: np.ndarray, iter
         vertices[inner] = sums / np.maximum(degree, 1)[:, None]
 
 
-def _fair_biharmonic(vertices: np.ndarray, faces: np.ndarray, first_inner: int) -> None:
+def _fair_biharmonic(vertices: np.ndarray, faces: np.ndarray, first_inner: int, passes: int = 2) -> None:
     """Move the vertices from ``first_inner`` on (every cap's inner vertices) to the solution of ``L^2 x = 0``.
 
-    ``L = D^-1 A - I`` is the umbrella operator of the whole capped mesh; only rows of inner vertices are solved,
-    so the original surface stays where it is and enters as the boundary condition. Each cap's inner vertices
-    are connected to its loop, so every block of the system is anchored and the system is non-singular.
+    ``L`` is the scale-dependent umbrella operator (Desbrun et al. 1999, the one Liepa 2003 fairs with):
+    ``L x_i = 2 / E_i * sum_j (x_j - x_i) / |e_ij|``, ``E_i`` the summed length of the edges at ``i``. Unlike the
+    plain umbrella it is a true second difference where edges differ in length: a cap's rings are spaced by its
+    radius over its ring count, which on a large loop is many boundary edges, and the plain operator would
+    amplify the surface's slope across the loop by that ratio (a balloon). The edge lengths come from the
+    current positions, so ``passes`` solves refine them. Only rows of inner vertices are solved, so the original
+    surface stays where it is and is the boundary condition; each cap's inner vertices reach its loop, so the
+    system is non-singular.
     """
     n = len(vertices)
     if first_inner >= n:
         return
-    adjacency = (vertex_adjacency(faces, n) != 0).astype(np.float64)
-    degree = np.asarray(adjacency.sum(axis=1)).ravel()
-    umbrella = sp.diags(1.0 / np.maximum(degree, 1.0)) @ adjacency - sp.identity(n, format="csr")
-    rows = (umbrella[first_inner:] @ umbrella).tocsc()
-    unknown, known = rows[:, first_inner:], rows[:, :first_inner]
-    solution = spsolve(unknown.tocsc(), -(known @ vertices[:first_inner]))
-    vertices[first_inner:] = np.asarray(solution).reshape(-1, 3)
+    # only the rows of inner vertices and of their loops enter L^2 at inner vertices: keep the edges at those
+    near = faces[(faces >= first_inner).any(axis=1)]
+    active = np.zeros(n, dtype=bool)
+    active[near.ravel()] = True
+    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    edges = np.unique(np.sort(edges[active[edges].any(axis=1)], axis=1), axis=0)
+    for _ in range(passes):
+        lengths = np.maximum(np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1), 1e-300)
+        inverse = sp.coo_matrix((1.0 / lengths, (edges[:, 0], edges[:, 1])), shape=(n, n))
+        inverse = (inverse + inverse.T).tocsr()
+        summed = np.bincount(edges.ravel(), weights=np.repeat(lengths, 2), minlength=n)
+        degree = sp.diags(np.asarray(inverse.sum(axis=1)).ravel())
+        operator = sp.diags(2.0 / np.maximum(summed, 1e-300)) @ (inverse - degree)
+        rows = (operator[first_inner:] @ operator).tocsc()
+        unknown, known = rows[:, first_inner:], rows[:, :first_inner]
+        solution = spsolve(unknown.tocsc(), -(known @ vertices[:first_inner]))
+        vertices[first_inner:] = np.asarray(solution).reshape(-1, 3)

@@ -85,3 +85,36 @@ def test_cap_vertices_stay_inside_the_loops_bounding_box(iterations):
     loop = capped.vertices[capped.loops[0]]
     cap = capped.vertices[capped.cap_vertices]
     assert np.all(cap >= loop.min(axis=0) - 1e-9) and np.all(cap <= loop.max(axis=0) + 1e-9)
+
+
+@pytest.mark.parametrize("fairing", ["membrane", "biharmonic"])
+def test_both_fairings_close_every_hole_with_consistent_orientation(fairing):
+    s = sphere()
+    z = s.triangles_center[:, 2]
+    partial = cut(s, (z < 0.7) & (z > -0.7))
+    capped = cap_holes(partial.vertices, partial.faces, fairing=fairing)
+    result = trimesh.Trimesh(capped.vertices, capped.faces, process=False)
+    assert result.is_watertight and result.is_winding_consistent
+    np.testing.assert_array_equal(capped.vertices[: partial.n_vertices], partial.vertices)
+
+
+def test_the_biharmonic_cap_continues_the_surface_where_the_membrane_is_flat():
+    # a sphere that lost its top: the biharmonic cap is a dome near the lost sphere, the membrane a flatter disc
+    s = sphere(4)
+    complete, _ = eigenpairs(*laplacian(s.vertices, s.faces), k=20)
+    partial = cut(s, s.triangles_center[:, 2] < 0.6)
+    caps = {fairing: cap_holes(partial.vertices, partial.faces, fairing=fairing) for fairing in ("membrane", "biharmonic")}
+    radius = {f: np.linalg.norm(c.vertices[c.cap_vertices], axis=1) for f, c in caps.items()}
+    assert radius["biharmonic"].min() > 0.8 and radius["biharmonic"].max() < 1.02
+    assert radius["membrane"].min() < radius["biharmonic"].min() - 0.1
+    errors = {}
+    for fairing, capped in caps.items():
+        values, _ = eigenpairs(*laplacian(capped.vertices, capped.faces), k=20)
+        errors[fairing] = np.abs(values[1:] / complete[1:] - 1).mean()
+    assert errors["biharmonic"] < 0.7 * errors["membrane"]
+
+
+def test_an_unknown_fairing_is_refused():
+    partial = cut(sphere(2), sphere(2).triangles_center[:, 2] < 0.5)
+    with pytest.raises(ValueError, match="fairing"):
+        cap_holes(partial.vertices, partial.faces, fairing="plaster")
