@@ -19,7 +19,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import spsolve
 
-from sparseshape.mesh import boundary_edges
+from sparseshape.mesh import boundary_edges, grow_mask
 
 FAIRINGS = ("membrane", "biharmonic")
 
@@ -239,16 +239,18 @@ def _fair_biharmonic(vertices: np.ndarray, faces: np.ndarray, first_inner: int, 
     radius over its ring count, which on a large loop is many boundary edges, and the plain operator would
     amplify the surface's slope across the loop by that ratio (a balloon). The edge lengths come from the
     current positions, so ``passes`` solves refine them. Only rows of inner vertices are solved, so the original
-    surface stays where it is and is the boundary condition; each cap's inner vertices reach its loop, so the
-    system is non-singular.
+    surface stays where it is and is the boundary condition (the loop and the ring beyond it); each cap's inner
+    vertices reach its loop, so the system is non-singular. (``L^3``, which would continue the curvature too,
+    overshoots: on a sphere that lost a small cap its cap bulged 18 % past the sphere, and it ballooned on an open
+    face mask's outline.)
     """
     n = len(vertices)
     if first_inner >= n:
         return
-    # only the rows of inner vertices and of their loops enter L^2 at inner vertices: keep the edges at those
-    near = faces[(faces >= first_inner).any(axis=1)]
-    active = np.zeros(n, dtype=bool)
-    active[near.ravel()] = True
+    # L^2 at an inner vertex reads the rows of L at it and at its neighbours: keep the edges at those vertices
+    inner = np.zeros(n, dtype=bool)
+    inner[first_inner:] = True
+    active = grow_mask(faces, inner, rings=1)
     edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
     edges = np.unique(np.sort(edges[active[edges].any(axis=1)], axis=1), axis=0)
     for _ in range(passes):
@@ -257,7 +259,7 @@ def _fair_biharmonic(vertices: np.ndarray, faces: np.ndarray, first_inner: int, 
         inverse = (inverse + inverse.T).tocsr()
         summed = np.bincount(edges.ravel(), weights=np.repeat(lengths, 2), minlength=n)
         degree = sp.diags(np.asarray(inverse.sum(axis=1)).ravel())
-        operator = sp.diags(2.0 / np.maximum(summed, 1e-300)) @ (inverse - degree)
+        operator = (sp.diags(2.0 / np.maximum(summed, 1e-300)) @ (inverse - degree)).tocsr()
         rows = (operator[first_inner:] @ operator).tocsc()
         unknown, known = rows[:, first_inner:], rows[:, :first_inner]
         solution = spsolve(unknown.tocsc(), -(known @ vertices[:first_inner]))

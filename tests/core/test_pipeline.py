@@ -194,6 +194,9 @@ def test_capping_keeps_descriptors_on_original_vertices_only():
     assert capped.n_vertices == mesh.n_vertices
     assert "capping" in capped.timings
     assert not np.allclose(capped.descriptors, plain.descriptors)  # the spectrum changed
+    faired = describe_query(mesh, Params(cap_holes=True, cap_fairing="biharmonic"))
+    np.testing.assert_array_equal(faired.kept_vertices, plain.kept_vertices)
+    assert not np.allclose(faired.descriptors, capped.descriptors)  # the fairing reaches the descriptors
 
 
 def test_robust_preset_differs_from_paper_only_where_documented():
