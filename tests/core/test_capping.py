@@ -103,7 +103,7 @@ def test_the_biharmonic_cap_continues_the_surface_where_the_membrane_is_flat():
     s = sphere(4)
     complete, _ = eigenpairs(*laplacian(s.vertices, s.faces), k=20)
     partial = cut(s, s.triangles_center[:, 2] < 0.6)
-    caps = {fairing: cap_holes(partial.vertices, partial.faces, fairing=fairing) for fairing in ("membrane", "biharmonic")}
+    caps = {f: cap_holes(partial.vertices, partial.faces, fairing=f) for f in ("membrane", "biharmonic")}
     radius = {f: np.linalg.norm(c.vertices[c.cap_vertices], axis=1) for f, c in caps.items()}
     assert radius["biharmonic"].min() > 0.8 and radius["biharmonic"].max() < 1.02
     assert radius["membrane"].min() < radius["biharmonic"].min() - 0.1

@@ -90,15 +90,17 @@ def test_the_old_ksvd_variant_keeps_the_version_it_had_before_the_fields_existed
     """Stored dictionaries are keyed by version: robust's parameters with the keep-better coding and
     near-duplicate replacement of issue 8 still hash to the version robust had before issue 13, and the preset's
     change of coding gave it a new one (its stored shapes are re-described by `sparseshape reindex`)."""
+    membrane_robust = replace(PRESETS["robust"], cap_fairing="membrane")
+    assert membrane_robust.version == "r1-38f6b707f7b1"  # robust before the biharmonic caps
     old_robust = replace(
-        PRESETS["robust"], ksvd_coding="keep-better", ksvd_replacement="unused+duplicates", signature="ihks",
+        membrane_robust, ksvd_coding="keep-better", ksvd_replacement="unused+duplicates", signature="ihks",
         time_window=0.1,
     )
     assert old_robust.version == "r1-5e5677548244"
-    ihks_robust = replace(PRESETS["robust"], signature="ihks", time_window=0.1)
+    ihks_robust = replace(membrane_robust, signature="ihks", time_window=0.1)
     assert ihks_robust.version == "r1-a43341858290"  # robust before its window
     assert replace(ihks_robust, time_window=0.4).version == "r1-5955440e9ca7"  # robust before the scale-invariant HKS
-    sihks_robust = replace(PRESETS["robust"], signature="sihks", time_window=0.1)
+    sihks_robust = replace(membrane_robust, signature="sihks", time_window=0.1)
     assert sihks_robust.version == "r1-d5501a18385b"  # robust before the projected pair
     assert PRESETS["robust"].version != old_robust.version
     variants = {replace(Params(), ksvd_coding=c, ksvd_replacement=r).version
@@ -205,8 +207,9 @@ def test_robust_preset_differs_from_paper_only_where_documented():
     assert (robust.ksvd_coding, robust.ksvd_replacement) == ("greedy", "unused")
     assert robust.signature == "sihks+ihks/10" and paper.signature == "ihks"
     assert (robust.time_window, paper.time_window) == (0.4, 0.1)
-    assert replace(robust, preset="paper", cap_holes=False, max_iter=paper.max_iter, signature=paper.signature,
-                   time_window=paper.time_window, ksvd_coding=paper.ksvd_coding,
+    assert robust.cap_fairing == "biharmonic" and paper.cap_fairing == "membrane"
+    assert replace(robust, preset="paper", cap_holes=False, cap_fairing=paper.cap_fairing, max_iter=paper.max_iter,
+                   signature=paper.signature, time_window=paper.time_window, ksvd_coding=paper.ksvd_coding,
                    ksvd_replacement=paper.ksvd_replacement) == paper
 
 
@@ -216,4 +219,4 @@ def test_preset_versions_are_pinned():
     from sparseshape import PRESETS
 
     assert PRESETS["paper"].version == "r1-a37016c47096"
-    assert PRESETS["robust"].version == "r1-38f6b707f7b1"
+    assert PRESETS["robust"].version == "r1-b44b2be7284f"
