@@ -1,7 +1,7 @@
 """Closing the holes of a partial mesh before its spectrum is computed (a lever beyond the paper, issue 8).
 
 A cut changes the Laplace-Beltrami spectrum of the whole shape, and so every HKS value, not only those near the cut.
-Capping each boundary loop with a smooth membrane makes the surface closed again, so the spectrum of a partial shape
+Capping each boundary loop with a smooth surface makes the shape closed again, so the spectrum of a partial shape
 is closer to that of its complete version. The cap's own vertices never contribute descriptors.
 
 Two fairings of the cap (``FAIRINGS``): ``"membrane"`` relaxes the rings towards a flat, minimal-area disc;
@@ -13,11 +13,12 @@ area and intrinsic distances are then closer to the missing part's than a flat d
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.linalg import spsolve
+from scipy.sparse.linalg import MatrixRankWarning, spsolve
 
 from sparseshape.mesh import boundary_edges, grow_mask
 
@@ -122,10 +123,11 @@ def cap_holes(
 
     - ``"membrane"``: umbrella (Laplacian) smoothing with the loop fixed, ``smoothing_iterations`` sweeps, which
       approximates a minimal, membrane-like surface rather than the flat cone of a single fan;
-    - ``"biharmonic"``: the exact solution of ``L^2 x = 0`` at the inner vertices (``L`` the umbrella operator of
-      the capped mesh), with every other vertex fixed. ``L^2`` at an inner vertex reaches two edges out, so the
-      loop and the surface ring next to it are its boundary condition: the cap meets the surface without a crease
-      (C1, Liepa 2003). ``smoothing_iterations`` is not used.
+    - ``"biharmonic"``: the exact solution of ``L^2 x = 0`` at the inner vertices (``L`` the scale-dependent
+      umbrella operator of the capped mesh, `_fair_biharmonic`), with every other vertex fixed. ``L^2`` at an
+      inner vertex reaches two edges out, so the loop and the surface ring next to it are its boundary condition:
+      the cap meets the surface without a crease (C1, Liepa 2003). Should the solve fail (a singular system on
+      degenerate input), the caps get the membrane instead, so a query is never lost to its fairing.
 
     Parameters
     ----------
@@ -158,9 +160,7 @@ def cap_holes(
         next_index += len(ring_vertices)
     all_vertices = np.concatenate(new_vertices)
     all_faces = np.concatenate(new_faces)
-    if fairing == "biharmonic":
-        _fair_biharmonic(all_vertices, all_faces, first_inner=len(vertices))
-    else:
+    if fairing == "membrane" or not _fair_biharmonic(all_vertices, all_faces, first_inner=len(vertices)):
         for inner, cap_faces in cap_blocks:
             _smooth(all_vertices, cap_faces, inner, smoothing_iterations)
     return CappedMesh(vertices=all_vertices, faces=all_faces, n_original_vertices=len(vertices), loops=loops)
@@ -230,7 +230,7 @@ def _smooth(vertices: np.ndarray, cap_faces: np.ndarray, inner: np.ndarray, iter
         vertices[inner] = sums / np.maximum(degree, 1)[:, None]
 
 
-def _fair_biharmonic(vertices: np.ndarray, faces: np.ndarray, first_inner: int, passes: int = 2) -> None:
+def _fair_biharmonic(vertices: np.ndarray, faces: np.ndarray, first_inner: int, passes: int = 2) -> bool:
     """Move the vertices from ``first_inner`` on (every cap's inner vertices) to the solution of ``L^2 x = 0``.
 
     ``L`` is the scale-dependent umbrella operator (Desbrun et al. 1999, the one Liepa 2003 fairs with):
@@ -243,10 +243,13 @@ def _fair_biharmonic(vertices: np.ndarray, faces: np.ndarray, first_inner: int, 
     vertices reach its loop, so the system is non-singular. (``L^3``, which would continue the curvature too,
     overshoots: on a sphere that lost a small cap its cap bulged 18 % past the sphere, and it ballooned on an open
     face mask's outline.)
+
+    Returns False, with ``vertices`` as they were, when a solve gives non-finite positions (singular system).
     """
     n = len(vertices)
     if first_inner >= n:
-        return
+        return True
+    start = vertices[first_inner:].copy()
     # L^2 at an inner vertex reads the rows of L at it and at its neighbours: keep the edges at those vertices
     inner = np.zeros(n, dtype=bool)
     inner[first_inner:] = True
@@ -262,5 +265,11 @@ def _fair_biharmonic(vertices: np.ndarray, faces: np.ndarray, first_inner: int, 
         operator = (sp.diags(2.0 / np.maximum(summed, 1e-300)) @ (inverse - degree)).tocsr()
         rows = (operator[first_inner:] @ operator).tocsc()
         unknown, known = rows[:, first_inner:], rows[:, :first_inner]
-        solution = spsolve(unknown.tocsc(), -(known @ vertices[:first_inner]))
-        vertices[first_inner:] = np.asarray(solution).reshape(-1, 3)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", MatrixRankWarning)  # answered below: non-finite positions
+            solution = np.asarray(spsolve(unknown.tocsc(), -(known @ vertices[:first_inner]))).reshape(-1, 3)
+        if not np.isfinite(solution).all():
+            vertices[first_inner:] = start
+            return False
+        vertices[first_inner:] = solution
+    return True

@@ -118,3 +118,13 @@ def test_an_unknown_fairing_is_refused():
     partial = cut(sphere(2), sphere(2).triangles_center[:, 2] < 0.5)
     with pytest.raises(ValueError, match="fairing"):
         cap_holes(partial.vertices, partial.faces, fairing="plaster")
+
+
+def test_a_failed_biharmonic_solve_falls_back_to_the_membrane(monkeypatch):
+    import sparseshape.capping as capping
+
+    partial = cut(sphere(), sphere().triangles_center[:, 2] < 0.6)
+    membrane = cap_holes(partial.vertices, partial.faces, fairing="membrane")
+    monkeypatch.setattr(capping, "spsolve", lambda matrix, rhs: np.full(rhs.shape, np.nan))  # a singular system
+    fallback = cap_holes(partial.vertices, partial.faces, fairing="biharmonic")
+    np.testing.assert_array_equal(fallback.vertices, membrane.vertices)
