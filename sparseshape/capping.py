@@ -23,6 +23,7 @@ from scipy.sparse.linalg import MatrixRankWarning, spsolve
 from sparseshape.mesh import boundary_edges, grow_mask
 
 FAIRINGS = ("membrane", "biharmonic")
+CAP_RINGS = ("uniform", "adaptive")
 
 
 @dataclass(frozen=True, eq=False)
@@ -113,7 +114,11 @@ def _split_at_repeats(walk: list[int]) -> list[np.ndarray]:
 
 
 def cap_holes(
-    vertices: np.ndarray, faces: np.ndarray, smoothing_iterations: int = 30, fairing: str = "membrane"
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    smoothing_iterations: int = 30,
+    fairing: str = "membrane",
+    rings: str = "uniform",
 ) -> CappedMesh:
     """Close every boundary loop with a smooth cap of concentric rings.
 
@@ -136,6 +141,9 @@ def cap_holes(
     smoothing_iterations : int
         Umbrella-smoothing sweeps over the cap's inner vertices for ``"membrane"`` (0: keep the straight rings).
     fairing : {"membrane", "biharmonic"}
+    rings : {"uniform", "adaptive"}
+        ``"uniform"``: every ring has the loop's vertex count (thin triangles towards the centre); ``"adaptive"``:
+        each ring's count shrinks with its circumference (`_adaptive_ring_cap`), about half the cap's vertices.
 
     Returns
     -------
@@ -143,6 +151,8 @@ def cap_holes(
     """
     if fairing not in FAIRINGS:
         raise ValueError(f"fairing must be one of {FAIRINGS}, not {fairing!r}")
+    if rings not in CAP_RINGS:
+        raise ValueError(f"rings must be one of {CAP_RINGS}, not {rings!r}")
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
     loops = boundary_loops(faces)
@@ -153,7 +163,7 @@ def cap_holes(
     cap_blocks: list[tuple[np.ndarray, np.ndarray]] = []
     for loop in loops:
         loop = _orient(loop, directed)
-        ring_vertices, cap_faces, inner = _ring_cap(vertices, loop, next_index)
+        ring_vertices, cap_faces, inner = _ring_cap(vertices, loop, next_index, rings)
         new_vertices.append(ring_vertices)
         new_faces.append(cap_faces)
         cap_blocks.append((inner, cap_faces))
@@ -178,7 +188,9 @@ def _orient(loop: np.ndarray, directed: set[tuple[int, int]]) -> np.ndarray:
     return loop if forward >= len(loop) / 2 else loop[::-1].copy()
 
 
-def _ring_cap(vertices: np.ndarray, loop: np.ndarray, first_new: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _ring_cap(
+    vertices: np.ndarray, loop: np.ndarray, first_new: int, rings: str = "uniform"
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     m = len(loop)
     if m == 3:
         return np.empty((0, 3)), loop[None, :].copy(), np.empty(0, dtype=np.int64)
@@ -187,29 +199,86 @@ def _ring_cap(vertices: np.ndarray, loop: np.ndarray, first_new: int) -> tuple[n
     edge_length = float(np.linalg.norm(points - np.roll(points, -1, axis=0), axis=1).mean())
     radius = float(np.linalg.norm(points - centroid, axis=1).mean())
     n_rings = int(np.clip(round(radius / max(edge_length, 1e-300)), 1, 30))
+    if rings == "adaptive":
+        return _adaptive_ring_cap(points, loop, centroid, n_rings, first_new)
     # ring r (1..n_rings-1) at fraction (1 - r/n_rings) of the way from the centroid to the loop
-    rings = [loop]
+    ring_indices = [loop]
     ring_points = []
     index = first_new
     for r in range(1, n_rings):
         fraction = 1.0 - r / n_rings
         ring_points.append(centroid + fraction * (points - centroid))
-        rings.append(np.arange(index, index + m))
+        ring_indices.append(np.arange(index, index + m))
         index += m
     centre_index = index
     ring_points.append(centroid[None, :])
     cap_faces = []
-    for outer, inner in zip(rings[:-1], rings[1:], strict=True):
+    for outer, inner in zip(ring_indices[:-1], ring_indices[1:], strict=True):
         for i in range(m):
             j = (i + 1) % m
             cap_faces.append((outer[j], outer[i], inner[i]))
             cap_faces.append((outer[j], inner[i], inner[j]))
-    last = rings[-1]
+    last = ring_indices[-1]
     for i in range(m):
         cap_faces.append((last[(i + 1) % m], last[i], centre_index))
     new_points = np.concatenate(ring_points)
     inner_vertices = np.arange(first_new, first_new + len(new_points))
     return new_points, np.asarray(cap_faces, dtype=np.int64), inner_vertices
+
+
+def _adaptive_ring_cap(
+    points: np.ndarray, loop: np.ndarray, centroid: np.ndarray, n_rings: int, first_new: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rings whose vertex count shrinks with their circumference (ring r of n: about ``m (1 - r/n)`` vertices,
+    at least 3), each the loop scaled towards the centroid and resampled evenly by arc length, zipped to the next
+    by parameter: triangles stay near the boundary edges' size instead of thinning to slivers at the centre, and
+    the cap has about half the vertices of `_ring_cap`'s uniform rings."""
+    m = len(loop)
+    steps = np.linalg.norm(np.roll(points, -1, axis=0) - points, axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(steps)])
+    perimeter = max(float(arc[-1]), 1e-300)
+    closed = np.vstack([points, points[:1]])
+    ring_indices, ring_params, ring_points = [loop], [arc[:-1] / perimeter], []
+    index = first_new
+    for r in range(1, n_rings):
+        fraction = 1.0 - r / n_rings
+        count = max(3, int(round(m * fraction)))
+        params = np.arange(count) / count
+        on_loop = np.column_stack([np.interp(params * perimeter, arc, closed[:, axis]) for axis in range(3)])
+        ring_points.append(centroid + fraction * (on_loop - centroid))
+        ring_indices.append(np.arange(index, index + count))
+        ring_params.append(params)
+        index += count
+    centre_index = index
+    ring_points.append(centroid[None, :])
+    cap_faces: list[tuple[int, int, int]] = []
+    for r in range(len(ring_indices) - 1):
+        cap_faces += _zip_rings(ring_indices[r], ring_params[r], ring_indices[r + 1], ring_params[r + 1])
+    last = ring_indices[-1]
+    for i in range(len(last)):
+        cap_faces.append((last[(i + 1) % len(last)], last[i], centre_index))
+    new_points = np.concatenate(ring_points)
+    inner_vertices = np.arange(first_new, first_new + len(new_points))
+    return new_points, np.asarray(cap_faces, dtype=np.int64), inner_vertices
+
+
+def _zip_rings(
+    outer: np.ndarray, outer_params: np.ndarray, inner: np.ndarray, inner_params: np.ndarray
+) -> list[tuple[int, int, int]]:
+    """Triangulate the strip between two closed rings by walking both in parameter order (each parameter in
+    [0, 1), both starting at 0), oriented as `_ring_cap`'s strips: ``len(outer) + len(inner)`` triangles."""
+    n_outer, n_inner = len(outer), len(inner)
+    next_outer = np.append(outer_params[1:], 1.0)
+    next_inner = np.append(inner_params[1:], 1.0)
+    faces, i, k = [], 0, 0
+    while i < n_outer or k < n_inner:
+        if k == n_inner or (i < n_outer and next_outer[i] <= next_inner[k]):
+            faces.append((int(outer[(i + 1) % n_outer]), int(outer[i]), int(inner[k % n_inner])))
+            i += 1
+        else:
+            faces.append((int(outer[i % n_outer]), int(inner[k]), int(inner[(k + 1) % n_inner])))
+            k += 1
+    return faces
 
 
 def _smooth(vertices: np.ndarray, cap_faces: np.ndarray, inner: np.ndarray, iterations: int) -> None:

@@ -10,7 +10,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
 
-from sparseshape.capping import FAIRINGS, cap_holes
+from sparseshape.capping import CAP_RINGS, FAIRINGS, cap_holes
 from sparseshape.descriptors import SIGNATURES, ihks, pair_basis, sihks, unit_rows
 from sparseshape.errors import InvalidMeshError, SpectrumError
 from sparseshape.mesh import Mesh, grow_mask
@@ -35,6 +35,7 @@ UNVERSIONED_AT = {
     "signature": "ihks",
     "max_descriptors": None,
     "cap_fairing": "membrane",
+    "cap_rings": "uniform",
 }
 
 
@@ -90,6 +91,11 @@ class Params:
         before the field) relaxes them towards a flat, minimal-area disc; "biharmonic" solves the thin-plate
         equation with the loop and the surface ring next to it fixed, so the cap continues the surface's slope (a
         dome, a rounded tip) and its area is closer to the missing part's. Read only when `cap_holes` is set.
+    cap_rings : {"uniform", "adaptive"}
+        How a cap is triangulated (`sparseshape.capping.cap_holes`): "uniform" (the behaviour from before the
+        field) gives every ring the loop's vertex count, so triangles thin to slivers at the centre; "adaptive"
+        shrinks each ring's count with its circumference: about half the cap's vertices, and so a smaller eigen
+        problem for a query with large holes. Read only when `cap_holes` is set.
     min_piece_share : float in (0, 1], or None
         A query in several connected pieces (not in the paper, which assumes one): None (default, the behaviour
         from before the field) describes its largest piece only; a share describes, beside the largest, every
@@ -123,6 +129,7 @@ class Params:
     coding: str = "greedy"
     cap_holes: bool = False
     cap_fairing: str = "membrane"
+    cap_rings: str = "uniform"
     min_piece_share: float | None = None
     max_descriptors: int | None = None
 
@@ -145,6 +152,7 @@ class Params:
             (self.min_piece_share is None or 0 < self.min_piece_share <= 1,
              "min_piece_share must be None or in (0, 1]"),
             (self.cap_fairing in FAIRINGS, f"cap_fairing must be one of {FAIRINGS}"),
+            (self.cap_rings in CAP_RINGS, f"cap_rings must be one of {CAP_RINGS}"),
             (self.max_descriptors is None or self.max_descriptors >= self.n_atoms,
              "max_descriptors must be None or at least n_atoms"),
         ]
@@ -459,7 +467,7 @@ def _spectral_descriptors(mesh: Mesh, params: Params) -> _Spectral:
     vertices, faces = mesh.vertices, mesh.faces
     if params.cap_holes and mesh.boundary_vertices.any():
         started = time.perf_counter()
-        capped = cap_holes(vertices, faces, fairing=params.cap_fairing)
+        capped = cap_holes(vertices, faces, fairing=params.cap_fairing, rings=params.cap_rings)
         vertices, faces = capped.vertices, capped.faces
         timings["capping"] = time.perf_counter() - started
     started = time.perf_counter()

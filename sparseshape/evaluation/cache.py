@@ -46,6 +46,7 @@ DESCRIPTOR_FIELDS = (
     "laplacian",
     "cap_holes",
     "cap_fairing",
+    "cap_rings",
     "min_piece_share",
     "max_descriptors",
 )
