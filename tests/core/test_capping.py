@@ -87,12 +87,13 @@ def test_cap_vertices_stay_inside_the_loops_bounding_box(iterations):
     assert np.all(cap >= loop.min(axis=0) - 1e-9) and np.all(cap <= loop.max(axis=0) + 1e-9)
 
 
+@pytest.mark.parametrize("rings", ["uniform", "adaptive"])
 @pytest.mark.parametrize("fairing", ["membrane", "biharmonic"])
-def test_both_fairings_close_every_hole_with_consistent_orientation(fairing):
+def test_every_fairing_and_triangulation_closes_every_hole_with_consistent_orientation(fairing, rings):
     s = sphere()
     z = s.triangles_center[:, 2]
     partial = cut(s, (z < 0.7) & (z > -0.7))
-    capped = cap_holes(partial.vertices, partial.faces, fairing=fairing)
+    capped = cap_holes(partial.vertices, partial.faces, fairing=fairing, rings=rings)
     result = trimesh.Trimesh(capped.vertices, capped.faces, process=False)
     assert result.is_watertight and result.is_winding_consistent
     np.testing.assert_array_equal(capped.vertices[: partial.n_vertices], partial.vertices)
@@ -128,3 +129,15 @@ def test_a_failed_biharmonic_solve_falls_back_to_the_membrane(monkeypatch):
     monkeypatch.setattr(capping, "spsolve", lambda matrix, rhs: np.full(rhs.shape, np.nan))  # a singular system
     fallback = cap_holes(partial.vertices, partial.faces, fairing="biharmonic")
     np.testing.assert_array_equal(fallback.vertices, membrane.vertices)
+
+
+def test_adaptive_rings_halve_the_caps_and_keep_them_close_to_the_lost_surface():
+    s = sphere(4)
+    partial = cut(s, s.triangles_center[:, 2] < 0.6)
+    uniform = cap_holes(partial.vertices, partial.faces, fairing="biharmonic")
+    adaptive = cap_holes(partial.vertices, partial.faces, fairing="biharmonic", rings="adaptive")
+    assert 0.4 < adaptive.cap_vertices.sum() / uniform.cap_vertices.sum() < 0.6
+    radius = np.linalg.norm(adaptive.vertices[adaptive.cap_vertices], axis=1)
+    assert radius.min() > 0.8 and radius.max() < 1.02
+    with pytest.raises(ValueError, match="rings"):
+        cap_holes(partial.vertices, partial.faces, rings="spiral")

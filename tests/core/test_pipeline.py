@@ -71,7 +71,7 @@ def test_params_version_is_stable_and_tracks_every_parameter():
     assert replace(Params(), preset="renamed").version == Params().version
     for change in [dict(sparsity=3), dict(n_atoms=24), dict(max_iter=10), dict(laplacian="cotangent"),
                    dict(boundary_rings=2), dict(seed=4), dict(time_window=0.2), dict(ksvd_coding="keep-better"),
-                   dict(signature="sihks"), dict(cap_fairing="biharmonic"),
+                   dict(signature="sihks"), dict(cap_fairing="biharmonic"), dict(cap_rings="adaptive"),
                    dict(ksvd_replacement="unused+duplicates")]:
         assert replace(Params(), **change).version != Params().version, change
     with pytest.raises(ValueError, match="sparsity"):
@@ -84,6 +84,8 @@ def test_params_version_is_stable_and_tracks_every_parameter():
         Params(ksvd_replacement="duplicates")
     with pytest.raises(ValueError, match="cap_fairing"):
         Params(cap_fairing="plaster")
+    with pytest.raises(ValueError, match="cap_rings"):
+        Params(cap_rings="spiral")
 
 
 def test_the_old_ksvd_variant_keeps_the_version_it_had_before_the_fields_existed():
