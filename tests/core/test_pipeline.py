@@ -92,7 +92,9 @@ def test_the_old_ksvd_variant_keeps_the_version_it_had_before_the_fields_existed
     """Stored dictionaries are keyed by version: robust's parameters with the keep-better coding and
     near-duplicate replacement of issue 8 still hash to the version robust had before issue 13, and the preset's
     change of coding gave it a new one (its stored shapes are re-described by `sparseshape reindex`)."""
-    membrane_robust = replace(PRESETS["robust"], cap_fairing="membrane")
+    uniform_robust = replace(PRESETS["robust"], cap_rings="uniform")
+    assert uniform_robust.version == "r1-b44b2be7284f"  # robust before the adaptive cap rings
+    membrane_robust = replace(uniform_robust, cap_fairing="membrane")
     assert membrane_robust.version == "r1-38f6b707f7b1"  # robust before the biharmonic caps
     old_robust = replace(
         membrane_robust, ksvd_coding="keep-better", ksvd_replacement="unused+duplicates", signature="ihks",
@@ -210,9 +212,10 @@ def test_robust_preset_differs_from_paper_only_where_documented():
     assert robust.signature == "sihks+ihks/10" and paper.signature == "ihks"
     assert (robust.time_window, paper.time_window) == (0.4, 0.1)
     assert robust.cap_fairing == "biharmonic" and paper.cap_fairing == "membrane"
-    assert replace(robust, preset="paper", cap_holes=False, cap_fairing=paper.cap_fairing, max_iter=paper.max_iter,
-                   signature=paper.signature, time_window=paper.time_window, ksvd_coding=paper.ksvd_coding,
-                   ksvd_replacement=paper.ksvd_replacement) == paper
+    assert robust.cap_rings == "adaptive" and paper.cap_rings == "uniform"
+    assert replace(robust, preset="paper", cap_holes=False, cap_fairing=paper.cap_fairing, cap_rings=paper.cap_rings,
+                   max_iter=paper.max_iter, signature=paper.signature, time_window=paper.time_window,
+                   ksvd_coding=paper.ksvd_coding, ksvd_replacement=paper.ksvd_replacement) == paper
 
 
 def test_preset_versions_are_pinned():
@@ -221,4 +224,4 @@ def test_preset_versions_are_pinned():
     from sparseshape import PRESETS
 
     assert PRESETS["paper"].version == "r1-a37016c47096"
-    assert PRESETS["robust"].version == "r1-b44b2be7284f"
+    assert PRESETS["robust"].version == "r1-2164ed4eb90f"
