@@ -139,5 +139,12 @@ def test_adaptive_rings_halve_the_caps_and_keep_them_close_to_the_lost_surface()
     assert 0.4 < adaptive.cap_vertices.sum() / uniform.cap_vertices.sum() < 0.6
     radius = np.linalg.norm(adaptive.vertices[adaptive.cap_vertices], axis=1)
     assert radius.min() > 0.8 and radius.max() < 1.02
+    # and the capped spectrum stays at least as close to the complete sphere's (measured 0.5 % vs 1.3 %)
+    complete, _ = eigenpairs(*laplacian(s.vertices, s.faces), k=30)
+    errors = {}
+    for name, capped in (("uniform", uniform), ("adaptive", adaptive)):
+        values, _ = eigenpairs(*laplacian(capped.vertices, capped.faces), k=30)
+        errors[name] = np.abs(values[1:] / complete[1:] - 1).mean()
+    assert errors["adaptive"] < errors["uniform"]
     with pytest.raises(ValueError, match="rings"):
         cap_holes(partial.vertices, partial.faces, rings="spiral")
