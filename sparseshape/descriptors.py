@@ -1,5 +1,5 @@
-"""Heat kernel signatures: plain HKS at given times, the paper's I-HKS with adaptive times (§3.3), and the
-scale-invariant HKS (an option of `Params.signature`)."""
+"""Heat kernel signatures: plain HKS at given times, the paper's I-HKS with adaptive times (§3.3), the
+scale-invariant HKS and the wave kernel signature (options of `Params.signature`)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import numpy as np
 from sparseshape.errors import SpectrumError
 
 LN10 = float(np.log(10.0))
-SIGNATURES = ("ihks", "sihks", "sihks+ihks", "sihks+ihks/10")
+SIGNATURES = ("ihks", "sihks", "sihks+ihks", "sihks+ihks/10", "wks")
 # "sihks+ihks/10": the 20-value pair projected on a fixed orthonormal 10-d basis shipped with the package (written
 # by `python -m bench.pair_basis --write`): the pair's information at the old width, so the old scoring cost.
 PAIR_BASIS_FILE = "pair_basis.npz"
@@ -134,6 +134,40 @@ def sihks(eigenvalues: np.ndarray, eigenvectors: np.ndarray, n_times: int = 10) 
     slope = np.diff(log_signature, axis=1)
     magnitudes = np.abs(np.fft.rfft(slope, axis=1))
     return unit_rows(magnitudes[:, 1 : n_times + 1])
+
+
+# Aubry et al.'s band width: 7 steps of a 100-energy grid over the log-eigenvalue range (their M = 100).
+WKS_SIGMA_STEPS = 7.0
+WKS_GRID = 100
+
+
+def wks(eigenvalues: np.ndarray, eigenvectors: np.ndarray, n_energies: int = 10) -> np.ndarray:
+    """Wave kernel signature (Aubry, Schlickewei & Cremers, ICCV 2011 workshops): at each log-energy ``e`` the
+    share of the quantum particle's probability at ``x``, ``sum_k phi_k(x)^2 g_e(lambda_k) / sum_k g_e(lambda_k)``
+    with ``g_e(lambda) = exp(-(e - log lambda)^2 / (2 sigma^2))``, a band-pass filter over the spectrum where the
+    HKS is a low-pass one, unit-normalised per row.
+
+    The energies follow Aubry et al.: ``e`` from ``log lambda_1 + 2 sigma`` to ``log lambda_max - 2 sigma``
+    (``lambda_1`` the first non-zero eigenvalue; the constant eigenvector carries no information), ``sigma`` 7
+    steps of a 100-energy grid over that range, and ``n_energies`` of them evenly spaced. Like the I-HKS times
+    the grid comes from the shape's own spectrum, so a uniform scaling changes nothing after the normalisation.
+
+    Returns
+    -------
+    ndarray of shape (n_vertices, n_energies), float64
+    """
+    eigenvalues = np.asarray(eigenvalues, dtype=np.float64)
+    eigenvectors = np.asarray(eigenvectors, dtype=np.float64)
+    positive = eigenvalues > eigenvalues[-1] * 1e-10
+    if positive.sum() < 2:
+        raise SpectrumError("the wave kernel signature needs at least two non-zero eigenvalues")
+    log_values = np.log(eigenvalues[positive])
+    span = float(log_values[-1] - log_values[0])
+    sigma = WKS_SIGMA_STEPS * span / WKS_GRID
+    energies = np.linspace(log_values[0] + 2 * sigma, log_values[-1] - 2 * sigma, n_energies)
+    filters = np.exp(-((energies[None, :] - log_values[:, None]) ** 2) / (2 * sigma**2))  # (k, n_energies)
+    squares = eigenvectors[:, positive] ** 2
+    return unit_rows((squares @ filters) / filters.sum(axis=0))
 
 
 @cache

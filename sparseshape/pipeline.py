@@ -11,7 +11,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 import numpy as np
 
 from sparseshape.capping import CAP_RINGS, FAIRINGS, cap_holes
-from sparseshape.descriptors import SIGNATURES, ihks, pair_basis, sihks, unit_rows
+from sparseshape.descriptors import SIGNATURES, ihks, pair_basis, sihks, unit_rows, wks
 from sparseshape.errors import InvalidMeshError, SpectrumError
 from sparseshape.mesh import Mesh, grow_mask
 from sparseshape.pieces import Piece, PieceInfo, split_pieces, unused_reason
@@ -51,12 +51,14 @@ class Params:
         Laplace-Beltrami eigenpairs used for the HKS (paper: 100).
     n_times : int
         Dimension of an I-HKS descriptor (paper: 10).
-    signature : {"ihks", "sihks", "sihks+ihks"}
+    signature : {"ihks", "sihks", "sihks+ihks", "sihks+ihks/10", "wks"}
         The local descriptor: "ihks" (paper) the HKS at ``n_times`` adaptive times, or "sihks" the scale-invariant
         HKS (`sparseshape.descriptors.sihks`: Fourier magnitudes of the log-HKS slope over a fixed log-time grid,
         ``n_times`` of them), which ignores `time_window`, or "sihks+ihks" both side by side (``2 * n_times``
         values, each half weighing the same; the I-HKS half reads `time_window`), or "sihks+ihks/10" that pair
-        projected on the shipped 10-d basis (`sparseshape.descriptors.pair_basis`; ``n_times`` must be 10).
+        projected on the shipped 10-d basis (`sparseshape.descriptors.pair_basis`; ``n_times`` must be 10), or
+        "wks" the wave kernel signature at ``n_times`` energies (`sparseshape.descriptors.wks`), which ignores
+        `time_window`.
     time_window : float
         Share of ``[t_min, t_max]`` the times span (paper: 1/10).
     boundary_rings : int
@@ -262,6 +264,8 @@ def local_descriptors(eigenvalues: np.ndarray, eigenvectors: np.ndarray, params:
     choice."""
     if params.signature == "sihks":
         return sihks(eigenvalues, eigenvectors, params.n_times)
+    if params.signature == "wks":
+        return wks(eigenvalues, eigenvectors, params.n_times)
     if params.signature in ("sihks+ihks", "sihks+ihks/10"):  # both halves unit rows: each weighs the same
         both = (sihks(eigenvalues, eigenvectors, params.n_times), ihks(eigenvalues, eigenvectors, params.n_times,
                                                                         params.time_window))

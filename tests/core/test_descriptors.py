@@ -6,7 +6,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 import sparseshape.descriptors as descriptors_module
-from sparseshape.descriptors import LN10, hks, ihks, ihks_times, sihks, sihks_times
+from sparseshape.descriptors import LN10, hks, ihks, ihks_times, sihks, sihks_times, wks
 from sparseshape.errors import SpectrumError
 from sparseshape.spectrum import eigenpairs, laplacian
 
@@ -105,6 +105,28 @@ def test_sihks_needs_enough_frequencies(bumpy):
     values, vectors = spectrum_of(*bumpy)
     with pytest.raises(ValueError, match="n_times"):
         sihks(values, vectors, n_times=500)
+
+
+def test_wks_matches_its_definition_and_ignores_scale(bumpy):
+    vertices, faces = bumpy
+    values, vectors = spectrum_of(vertices, faces)
+    descriptors = wks(values, vectors, n_energies=10)
+    assert descriptors.shape == (len(vertices), 10)
+    np.testing.assert_allclose(np.linalg.norm(descriptors, axis=1), 1.0, rtol=1e-12)
+    assert np.all(descriptors > 0) and np.ptp(descriptors[:, 5]) > 1e-3
+    # one vertex by hand: energies from log lambda_1 + 2 sigma to log lambda_max - 2 sigma, sigma = 7 % of the range
+    logs = np.log(values[1:])
+    sigma = 0.07 * (logs[-1] - logs[0])
+    row = []
+    for energy in np.linspace(logs[0] + 2 * sigma, logs[-1] - 2 * sigma, 10):
+        weights = np.exp(-((energy - logs) ** 2) / (2 * sigma**2))
+        row.append((vectors[17, 1:] ** 2 * weights).sum() / weights.sum())
+    np.testing.assert_allclose(descriptors[17], np.array(row) / np.linalg.norm(row), rtol=1e-10)
+    # the energies come from the shape's own spectrum: a scaled copy has the same signature
+    scaled = wks(*spectrum_of(3.0 * vertices, faces))
+    assert np.abs(scaled - descriptors).max() < 1e-6
+    with pytest.raises(SpectrumError, match="non-zero"):
+        wks(np.array([0.0, 1.0]), np.ones((4, 2)))
 
 
 def test_sihks_and_ihks_side_by_side_weigh_the_same(bumpy):
