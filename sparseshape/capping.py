@@ -143,7 +143,7 @@ def cap_holes(
     fairing : {"membrane", "biharmonic"}
     rings : {"uniform", "adaptive"}
         ``"uniform"``: every ring has the loop's vertex count (thin triangles towards the centre); ``"adaptive"``:
-        each ring's count shrinks with its circumference (`_adaptive_ring_cap`), about half the cap's vertices.
+        each ring's count shrinks with its circumference (`_ring_cap`), about half the cap's vertices.
 
     Returns
     -------
@@ -191,60 +191,35 @@ def _orient(loop: np.ndarray, directed: set[tuple[int, int]]) -> np.ndarray:
 def _ring_cap(
     vertices: np.ndarray, loop: np.ndarray, first_new: int, rings: str = "uniform"
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Concentric rings from the loop to its centroid, about one boundary edge apart (at most 30), then a fan.
+
+    Ring r of n lies at fraction ``1 - r/n`` of the way from the centroid to the loop. ``"uniform"``: every ring
+    is the loop scaled, with the loop's vertex count; ``"adaptive"``: ring r has about ``m (1 - r/n)`` vertices
+    (at least 3), the loop resampled evenly by arc length and then scaled, so triangles stay near the boundary
+    edges' size instead of thinning to slivers at the centre, and the cap has about half the vertices. Rings are
+    zipped to the next by arc-length parameter (`_zip_rings`)."""
     m = len(loop)
     if m == 3:
         return np.empty((0, 3)), loop[None, :].copy(), np.empty(0, dtype=np.int64)
     points = vertices[loop]
     centroid = points.mean(axis=0)
-    edge_length = float(np.linalg.norm(points - np.roll(points, -1, axis=0), axis=1).mean())
-    radius = float(np.linalg.norm(points - centroid, axis=1).mean())
-    n_rings = int(np.clip(round(radius / max(edge_length, 1e-300)), 1, 30))
-    if rings == "adaptive":
-        return _adaptive_ring_cap(points, loop, centroid, n_rings, first_new)
-    # ring r (1..n_rings-1) at fraction (1 - r/n_rings) of the way from the centroid to the loop
-    ring_indices = [loop]
-    ring_points = []
-    index = first_new
-    for r in range(1, n_rings):
-        fraction = 1.0 - r / n_rings
-        ring_points.append(centroid + fraction * (points - centroid))
-        ring_indices.append(np.arange(index, index + m))
-        index += m
-    centre_index = index
-    ring_points.append(centroid[None, :])
-    cap_faces = []
-    for outer, inner in zip(ring_indices[:-1], ring_indices[1:], strict=True):
-        for i in range(m):
-            j = (i + 1) % m
-            cap_faces.append((outer[j], outer[i], inner[i]))
-            cap_faces.append((outer[j], inner[i], inner[j]))
-    last = ring_indices[-1]
-    for i in range(m):
-        cap_faces.append((last[(i + 1) % m], last[i], centre_index))
-    new_points = np.concatenate(ring_points)
-    inner_vertices = np.arange(first_new, first_new + len(new_points))
-    return new_points, np.asarray(cap_faces, dtype=np.int64), inner_vertices
-
-
-def _adaptive_ring_cap(
-    points: np.ndarray, loop: np.ndarray, centroid: np.ndarray, n_rings: int, first_new: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Rings whose vertex count shrinks with their circumference (ring r of n: about ``m (1 - r/n)`` vertices,
-    at least 3), each the loop scaled towards the centroid and resampled evenly by arc length, zipped to the next
-    by parameter: triangles stay near the boundary edges' size instead of thinning to slivers at the centre, and
-    the cap has about half the vertices of `_ring_cap`'s uniform rings."""
-    m = len(loop)
     steps = np.linalg.norm(np.roll(points, -1, axis=0) - points, axis=1)
+    radius = float(np.linalg.norm(points - centroid, axis=1).mean())
+    n_rings = int(np.clip(round(radius / max(float(steps.mean()), 1e-300)), 1, 30))
     arc = np.concatenate([[0.0], np.cumsum(steps)])
     perimeter = max(float(arc[-1]), 1e-300)
+    loop_params = arc[:-1] / perimeter
     closed = np.vstack([points, points[:1]])
-    ring_indices, ring_params, ring_points = [loop], [arc[:-1] / perimeter], []
+    ring_indices, ring_params, ring_points = [loop], [loop_params], []
     index = first_new
     for r in range(1, n_rings):
         fraction = 1.0 - r / n_rings
-        count = max(3, int(round(m * fraction)))
-        params = np.arange(count) / count
-        on_loop = np.column_stack([np.interp(params * perimeter, arc, closed[:, axis]) for axis in range(3)])
+        if rings == "adaptive":
+            count = max(3, int(round(m * fraction)))
+            params = np.arange(count) / count
+            on_loop = np.column_stack([np.interp(params * perimeter, arc, closed[:, axis]) for axis in range(3)])
+        else:
+            count, params, on_loop = m, loop_params, points
         ring_points.append(centroid + fraction * (on_loop - centroid))
         ring_indices.append(np.arange(index, index + count))
         ring_params.append(params)
@@ -266,7 +241,8 @@ def _zip_rings(
     outer: np.ndarray, outer_params: np.ndarray, inner: np.ndarray, inner_params: np.ndarray
 ) -> list[tuple[int, int, int]]:
     """Triangulate the strip between two closed rings by walking both in parameter order (each parameter in
-    [0, 1), both starting at 0), oriented as `_ring_cap`'s strips: ``len(outer) + len(inner)`` triangles."""
+    [0, 1), both starting at 0), faces oriented as the surface's: ``len(outer) + len(inner)`` triangles. Two
+    rings with the same parameters give the quad strip split on the same diagonal each time."""
     n_outer, n_inner = len(outer), len(inner)
     next_outer = np.append(outer_params[1:], 1.0)
     next_inner = np.append(inner_params[1:], 1.0)

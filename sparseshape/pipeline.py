@@ -205,10 +205,11 @@ PRESETS: dict[str, Params] = {
     # pooled partial Top-3 +1.0 [+0.4, +1.7], +0.5 [-0.0, +1.0], +1.0 [+0.5, +1.6]; all 8046 queries +0.9
     # [+0.5, +1.2], holes at 30 % +2.5 [+1.4, +3.6]; sumner_poses +0.6 [-0.3, +1.6]. Then the caps' rings thinned
     # with their circumference (half the cap's vertices), three draws: all 8046 queries +0.2 [+0.0, +0.5], Top-1
-    # +0.4 [+0.2, +0.7], sumner_poses +1.5 [+0.6, +2.7] (its open faces), watertight07 +0.1 [-0.1, +0.3], and a
-    # third less time describing partial queries. Each change changed its version (r1-5e5677548244 ->
-    # r1-a43341858290 -> r1-806f7e61eba9 -> r1-be9c309a53f9 -> r1-5955440e9ca7 -> r1-d5501a18385b ->
-    # r1-38f6b707f7b1 -> r1-b44b2be7284f -> this one): stored shapes need `sparseshape reindex`.
+    # +0.4 [+0.2, +0.7], sumner_poses +1.5 [+0.6, +2.7] (its open faces), watertight07 +0.1 [-0.1, +0.3]; describing
+    # a partial 10k-vertex query 5 % faster at 10 % missing, 30 % at 30 % (`python -m bench.capping`). Each change
+    # changed its version (r1-5e5677548244 -> r1-a43341858290 -> r1-806f7e61eba9 -> r1-be9c309a53f9 ->
+    # r1-5955440e9ca7 -> r1-d5501a18385b -> r1-38f6b707f7b1 -> r1-b44b2be7284f -> this one): stored shapes need
+    # `sparseshape reindex`.
     "robust": Params(
         preset="robust", cap_holes=True, cap_fairing="biharmonic", cap_rings="adaptive", max_iter=50,
         signature="sihks+ihks/10", time_window=0.4,
