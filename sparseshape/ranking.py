@@ -60,6 +60,11 @@ class Ranking:
     sample_shapes : int
         With ``sample="library"``: at most this many library shapes, those first in the order of their content
         hash (an order no arrival order changes, `sparseshape.calibration.library_sample`); 0: every one.
+    expansion : int
+        Query expansion (`expanded`): the ranking of every query is blended with the library's own rankings
+        from its ``expansion`` nearest candidates; 0: off.
+    expansion_weight : float in [0, 1)
+        The library rankings' share of the blend.
     symmetric : bool
         Rank a complete query (no boundary) by the mean of both directions of eq. 9: the query's descriptors
         under the candidate's dictionary and the candidate's descriptors under the query's (`symmetrised`). A hub
@@ -76,6 +81,8 @@ class Ranking:
     dna_fusion: float = 0.0
     sample: str = "library"
     sample_shapes: int = 0
+    expansion: int = 0
+    expansion_weight: float = 0.5
 
     def __post_init__(self) -> None:
         if self.calibration not in CALIBRATIONS:
@@ -94,6 +101,10 @@ class Ranking:
             raise ValueError(f"sample_shapes must be >= 0 (0: every library shape); got {self.sample_shapes}")
         if self.csls_k < 1:
             raise ValueError(f"csls_k must be >= 1; got {self.csls_k}")
+        if self.expansion < 0:
+            raise ValueError(f"expansion must be >= 0 (0: off); got {self.expansion}")
+        if not 0 <= self.expansion_weight < 1:
+            raise ValueError(f"expansion_weight must be in [0, 1); got {self.expansion_weight}")
 
     def calibrates(self, has_boundary: bool) -> bool:
         """Whether a query with (or without) a boundary is ranked by calibrated distances."""
@@ -192,6 +203,47 @@ def fuse(
         fused += extra * standardised(distances, exclude)
         weight += extra
     return (1 - weight) * standardised(ours, exclude) + fused
+
+
+def expanded(
+    distances: np.ndarray, library: np.ndarray, k: int, weight: float, exclude: int | None = None
+) -> np.ndarray:
+    """A query's distances blended with the library's own from its ``k`` nearest candidates (average query
+    expansion, written for distances): ``(1 - weight) * z + weight * mean_t z_t``, with ``z`` the query's
+    distances standardised over the candidates and ``z_t`` candidate t's row of ``library`` standardised the
+    same way, t counted as its own nearest. Shapes close to several of the query's best candidates move up:
+    a look-alike of another class that outscores the right shapes alone is outvoted by their neighbours.
+
+    Parameters
+    ----------
+    distances : ndarray of shape (n,)
+        The query's distance to every candidate.
+    library : ndarray of shape (n, n)
+        ``library[t, j]``: how candidate t (as a complete query) ranks candidate j; the diagonal is ignored.
+    exclude : int, optional
+        A candidate the query must never be ranked against (its own source): not a neighbour, not counted in
+        any standardisation, its value returned as it was.
+    """
+    z = standardised(distances, exclude)
+    candidates = np.flatnonzero(np.isfinite(z))
+    if exclude is not None:
+        candidates = candidates[candidates != exclude]
+    if k == 0 or weight == 0 or candidates.size < 2:
+        return z
+    nearest = candidates[np.argsort(z[candidates], kind="stable")[: min(k, candidates.size)]]
+    votes = np.zeros_like(z)
+    for t in nearest:
+        row = np.array(library[t], dtype=np.float64)
+        row[t] = np.nan
+        if exclude is not None:
+            row[exclude] = np.nan
+        zt = standardised(row)
+        zt[t] = np.nanmin(zt)  # a candidate is its own nearest neighbour
+        votes += np.where(np.isfinite(zt), zt, 0.0)
+    blended = (1 - weight) * z + weight * votes / nearest.size
+    if exclude is not None:
+        blended[exclude] = distances[exclude]
+    return blended
 
 
 # The ranking of each preset of `sparseshape.pipeline.PRESETS` (keyed by `Params.preset`). "robust" fuses complete

@@ -76,6 +76,14 @@ def evaluate(
             "(repeatable), e.g. --rank fusion=0 --rank calibration=znorm --rank scope=all --rank trim=0.8.",
         ),
     ] = None,
+    augment: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--augment",
+            help="Learn each library dictionary from partial versions of its shape too, KIND:STRENGTH "
+            "(repeatable), e.g. --augment cuts:2 --augment holes:2 (sparseshape.evaluation.augment).",
+        ),
+    ] = None,
     seed: Annotated[int, typer.Option(help="Seeds the query shapes, their cuts and the bootstrap.")] = 0,
     resamples: Annotated[int, typer.Option(min=1, help="Bootstrap resamples for NN/FT/ST intervals.")] = 2000,
     sweep: Annotated[bool, typer.Option("--sweep/--no-sweep", help="Sparsity / dictionary-size sweep.")] = False,
@@ -100,6 +108,7 @@ def evaluate(
 
     from sparseshape import PRESETS
     from sparseshape import evaluation as engine
+    from sparseshape.evaluation.augment import parse_augment
     from sparseshape.ranking import PRESET_RANKINGS
 
     console = Console(stderr=True)
@@ -115,6 +124,10 @@ def evaluate(
         params = replace(params, max_iter=max_iter)
     params = _with_overrides(params, set_ or [])
     ranking = _with_overrides(PRESET_RANKINGS[preset], rank or [], option="--rank")
+    try:
+        augment_versions = parse_augment(augment or [])
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--augment") from exc
     try:
         engine.read_dataset(dataset_dir)
     except ValueError as exc:
@@ -135,6 +148,7 @@ def evaluate(
             sweep_classes=sweep_subset,
             sweep_max_iter=sweep_max_iter,
             ranking=ranking,
+            augment=augment_versions,
             progress=notify,
         )
     report.command = "sparseshape " + " ".join(shlex.quote(a) for a in sys.argv[1:])

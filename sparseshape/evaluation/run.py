@@ -39,6 +39,7 @@ from threadpoolctl import threadpool_limits
 
 from sparseshape import bof, calibration
 from sparseshape.evaluation import baselines, measures, metrics
+from sparseshape.evaluation.augment import AUGMENT_SEED_OFFSET, augment_task
 from sparseshape.evaluation.cache import StageKeys, code_digest, dictionary_key
 from sparseshape.evaluation.incomplete import DEFAULT_TARGETS, N_HOLES
 from sparseshape.evaluation.intervals import RESAMPLES
@@ -53,7 +54,7 @@ from sparseshape.evaluation.tasks import (
     query_task,
 )
 from sparseshape.pipeline import Params
-from sparseshape.ranking import Ranking, calibrate, calibration_stats, fuse, symmetrised
+from sparseshape.ranking import Ranking, calibrate, calibration_stats, expanded, fuse, symmetrised
 
 SWEEP_SPARSITIES = (1, 2, 3, 4, 6, 8)
 SWEEP_ATOMS = (12, 24, 48)
@@ -121,6 +122,7 @@ class _Run:
     notify: Progress
     failures: list[dict[str, str]] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
+    augment: tuple[tuple[str, int], ...] = ()
 
     def map(self, fn: Callable[..., Any], tasks: list[tuple], stage: str) -> list[Any]:
         return _run(self.pool, fn, tasks, stage, self.notify)
@@ -170,6 +172,7 @@ def run_evaluation(
     sweep_classes: int | None = None,
     sweep_max_iter: int | None = None,
     ranking: Ranking | None = None,
+    augment: Sequence[tuple[str, int]] = (),
     progress: Progress | None = None,
 ) -> EvaluationReport:
     """Evaluate retrieval on a labelled folder; see the module docstring for what is measured.
@@ -210,6 +213,9 @@ def run_evaluation(
         How ours ranks (`sparseshape.ranking`; default: raw eq. 9). Calibration statistics come from the complete
         shapes' distance matrix, each query's own source and each dictionary's own shape left out (a library
         sample of every other shape, all of its descriptors).
+    augment : sequence of (kind, strength)
+        Learn each database shape's dictionary from its own descriptors and those of one partial version of it
+        per item (`sparseshape.evaluation.augment`); empty: its own descriptors only (the method).
     progress : callable, optional
         ``progress(stage, done, total)`` after each unit of work.
 
@@ -228,25 +234,30 @@ def run_evaluation(
     with _executor(workers) as pool:
         ranking = ranking or Ranking()
         run = _Run(pool, params, ranking, keys, None if cache_dir is None else str(cache_dir), progress or _quiet)
+        run.augment = tuple(augment)
         database = _describe_database(run, shapes)
         stack = np.stack([r["dictionary"] for _, r in database]).astype(np.float32)
+        if run.augment:
+            stack = _augmented_stack(run, database, plan, run.augment)
         vocabulary = baselines.learn_vocabulary([r["hks"] for _, r in database], seed=seed)
         db_bof = np.stack([baselines.bag_of_features(r["hks"], vocabulary) for _, r in database])
         db_dna = np.stack([r["dna"] for _, r in database])
         sweep_plan = _SweepPlan(sweep_sparsities, sweep_atoms, sweep_classes, sweep_max_iter)
         swept = _sweep_stacks(run, database, stack, sweep_plan, seed) if sweep else None
         scoring = _scoring(params, stack, swept, ranking.trim)
-        complete = None
-        if "complete" in plan.kinds or ranking.calibration != "none":
+        complete = library = None
+        if "complete" in plan.kinds or ranking.calibration != "none" or ranking.expansion > 0:
             with run.timed("complete"):
                 complete = _score(run, stack, [r["descriptors"] for _, r in database], "complete shapes")
         calibrator = _calibrator(run, stack, complete, [s.sha256 for s, _ in database])
-        records = _partial_queries(run, database, plan, scoring, vocabulary, (db_bof, db_dna), swept, calibrator)
+        if complete is not None:
+            library = _complete_ranking(run, complete, db_dna, _shipped_bof(database, ranking), calibrator)
+        records = _partial_queries(
+            run, database, plan, scoring, vocabulary, (db_bof, db_dna), swept, calibrator, library
+        )
         if "complete" in plan.kinds:
-            assert complete is not None
-            records += _complete_queries(
-                run, database, complete, db_bof, db_dna, _shipped_bof(database, ranking), calibrator
-            )
+            assert library is not None
+            records += _complete_queries(run, database, library, db_bof, db_dna)
     run.timings["total"] = time.perf_counter() - started
     run.timings["describe_mean_per_shape"] = float(np.mean([r["seconds"] for _, r in database]))
     return _assemble_report(folder, run, database, records, plan, workers, swept=swept, code=code)
@@ -314,8 +325,10 @@ def _partial_queries(
     db_features: tuple[np.ndarray, np.ndarray],
     swept: _Sweep | None,
     calibrator: Calibrator | None,
+    library: np.ndarray | None = None,
 ) -> list[dict[str, Any]]:
-    """Cut, describe and score every partial query; one outcome record per query that worked."""
+    """Cut, describe and score every partial query; one outcome record per query that worked. ``library`` is
+    how each database shape ranks the others (`_complete_ranking`), which query expansion needs."""
     if not plan.partial:
         return []
     sources = _choose_sources([s.label for s, _ in database], plan.per_class, plan.seed)
@@ -344,6 +357,9 @@ def _partial_queries(
                 dna_weight = run.ranking.dna_fusion
                 also = [(dna, dna_weight)] if dna_weight > 0 else []
                 ours = fuse(ours, bof, run.ranking.fusion, exclude=i, also=also)
+            if run.ranking.expansion > 0:
+                assert library is not None
+                ours = expanded(ours, library, run.ranking.expansion, run.ranking.expansion_weight, exclude=i)
             distances = {"ours": ours, "hks_bof": bof, "shape_dna": dna}
             records.append(_partial_record(shape, kind, level, plan, distances, labels, i))
             if swept is not None:
@@ -409,29 +425,41 @@ def _shipped_bof(database: list[Described], ranking: Ranking) -> np.ndarray | No
     return np.stack([bof.bag_of_features(r["hks"], vocabulary) for _, r in database])
 
 
-def _complete_queries(
+def _complete_ranking(
     run: _Run,
-    database: list[Described],
     complete: np.ndarray,
-    db_bof: np.ndarray,
     db_dna: np.ndarray,
     shipped_bof: np.ndarray | None = None,
     calibrator: Calibrator | None = None,
-) -> list[dict[str, Any]]:
-    """Every database shape against all the others (itself left out): one outcome record each."""
-    labels = [s.label for s, _ in database]
+) -> np.ndarray:
+    """How each database shape, as a complete query, ranks the others under ``run.ranking`` before any query
+    expansion: row i, lower is nearer; the diagonal means nothing."""
     ours = symmetrised(complete) if run.ranking.symmetric else complete
     if run.ranking.calibrates(has_boundary=False):
         assert calibrator is not None
         ours = np.stack([calibrator(row, i) for i, row in enumerate(complete)])
-    dna = baselines.shape_dna_distances(db_dna, db_dna)
     if shipped_bof is not None:
+        dna = baselines.shape_dna_distances(db_dna, db_dna)
         fused_with = baselines.l1_distances(shipped_bof, shipped_bof)
         weight, dna_weight = run.ranking.fusion, run.ranking.dna_fusion
         ours = np.stack([
             fuse(row, fused_with[i], weight, i, also=[(dna[i], dna_weight)] if dna_weight > 0 else [])
             for i, row in enumerate(ours)
         ])
+    return ours
+
+
+def _complete_queries(
+    run: _Run, database: list[Described], library: np.ndarray, db_bof: np.ndarray, db_dna: np.ndarray
+) -> list[dict[str, Any]]:
+    """Every database shape against all the others (itself left out): one outcome record each. ``library`` is
+    `_complete_ranking`'s matrix."""
+    labels = [s.label for s, _ in database]
+    ours = library
+    if run.ranking.expansion > 0:
+        k, weight = run.ranking.expansion, run.ranking.expansion_weight
+        ours = np.stack([expanded(row, library, k, weight, exclude=i) for i, row in enumerate(library)])
+    dna = baselines.shape_dna_distances(db_dna, db_dna)
     distances = {"ours": ours, "hks_bof": baselines.l1_distances(db_bof, db_bof), "shape_dna": dna}
     outcomes = {}
     for method, matrix in distances.items():
@@ -498,6 +526,27 @@ def library_calibrator(complete: np.ndarray, hashes: Sequence[str], ranking: Ran
         return calibrate(row, shift, scale)
 
     return against_library
+
+
+def _augmented_stack(
+    run: _Run, database: list[Described], plan: _Plan, versions: tuple[tuple[str, int], ...]
+) -> np.ndarray:
+    """Every database shape's dictionary learned from its descriptors and its partial versions' (`augment`)."""
+    seed = plan.seed + AUGMENT_SEED_OFFSET
+    jobs = [
+        replace(_job(shape, "holes", plan), cut_seed=cut_seed(seed, shape.file)) for shape, _ in database
+    ]
+    with run.timed("augment"):
+        extra = run.map(augment_task, [(job, versions, run.params, run.keys, run.cache) for job in jobs], "augment")
+    key = f"{run.keys.dictionaries}-aug-" + hashlib.sha256(
+        repr((versions, seed, run.keys.cuts, plan.targets, plan.n_holes)).encode()
+    ).hexdigest()[:8]
+    tasks = [
+        (np.vstack([r["descriptors"], more]), run.params, key, run.cache, shape.sha256)
+        for (shape, r), more in zip(database, extra, strict=True)
+    ]
+    with run.timed("augmented dictionaries"):
+        return np.stack(run.map(dictionary_task, tasks, "augmented dictionaries")).astype(np.float32)
 
 
 def _score(run: _Run, stack: np.ndarray, descriptor_sets: list[np.ndarray], stage: str) -> np.ndarray:
@@ -626,7 +675,7 @@ def _assemble_report(
             "dictionaries": run.keys.dictionaries,
             "cuts": run.keys.cuts,
         },
-        settings=_settings(plan, records, workers, run.ranking),
+        settings=_settings(plan, records, workers, run.ranking, run.augment),
         missing_rates=measures.missing_summary(records, plan.partial, plan.strengths),
         pieces={kind: measures.pieces_summary(records, kind, plan.strengths) for kind in plan.partial},
         hit_rates={
@@ -653,7 +702,9 @@ def _assemble_report(
     )
 
 
-def _settings(plan: _Plan, records: list[dict[str, Any]], workers: int, ranking: Ranking) -> dict[str, Any]:
+def _settings(
+    plan: _Plan, records: list[dict[str, Any]], workers: int, ranking: Ranking, augment: tuple = ()
+) -> dict[str, Any]:
     sources = sorted({q["file"] for q in records if q["kind"] in PARTIAL})
     return {
         "sources": "every shape" if plan.per_class is None else f"{plan.per_class} shape(s) per class, seeded",
@@ -667,6 +718,7 @@ def _settings(plan: _Plan, records: list[dict[str, Any]], workers: int, ranking:
         "cut_styles": {kind: PARTIAL_KINDS[kind] for kind in plan.partial},
         "seed": plan.seed,
         "ranking": asdict(ranking),
+        "augment": [f"{kind}:{strength}" for kind, strength in augment],
         "workers": workers,
         "headline": "leave_one_out",
         "intervals": {

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from sparseshape.ranking import Ranking, calibrate, calibration_stats, fuse, symmetrised, trimmed_mean
+from sparseshape.ranking import Ranking, calibrate, calibration_stats, expanded, fuse, symmetrised, trimmed_mean
 
 
 def test_trimmed_mean_keeps_the_smallest_share():
@@ -97,3 +97,40 @@ def test_symmetrised_averages_both_directions_and_demotes_a_hub():
     with pytest.raises(ValueError, match="square"):
         symmetrised(np.zeros((2, 3)))
     assert Ranking().symmetric is False
+
+
+def test_expansion_lets_the_neighbours_of_the_best_candidates_outvote_a_look_alike():
+    # candidates 0-2 are one class (near each other), 3 a look-alike of another class (far from all of them)
+    library = np.array([
+        [0.0, 1.0, 1.0, 9.0],
+        [1.0, 0.0, 1.0, 9.0],
+        [1.0, 1.0, 0.0, 9.0],
+        [9.0, 9.0, 9.0, 0.0],
+    ])
+    query = np.array([2.0, 2.5, 4.0, 1.9])  # the look-alike is nearest alone; two of the class are next
+    assert np.argmin(query) == 3
+    blended = expanded(query, library, k=3, weight=0.5)
+    assert np.argsort(blended)[:3].tolist() == [0, 1, 3]
+    np.testing.assert_allclose(expanded(query, library, k=0, weight=0.5), expanded(query, library, k=3, weight=0.0))
+
+
+def test_expansion_never_uses_the_excluded_source():
+    rng = np.random.default_rng(0)
+    library = rng.random((6, 6))
+    query = rng.random(6)
+    query[2] = -5.0  # the source: nearest by far, so it would be the first neighbour if it were not excluded
+    moved = library.copy()
+    moved[2] = rng.random(6)  # the source's own row changes nothing
+    moved[:, 2] = rng.random(6)  # nor does any shape's distance to it
+    a = expanded(query, library, k=2, weight=0.5, exclude=2)
+    b = expanded(query, moved, k=2, weight=0.5, exclude=2)
+    keep = np.arange(6) != 2
+    np.testing.assert_allclose(a[keep], b[keep])
+    assert a[2] == query[2]
+
+
+def test_expansion_is_validated():
+    with pytest.raises(ValueError, match="expansion"):
+        Ranking(expansion=-1)
+    with pytest.raises(ValueError, match="expansion_weight"):
+        Ranking(expansion=3, expansion_weight=1.0)

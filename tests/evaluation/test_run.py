@@ -12,11 +12,13 @@ import trimesh
 from sparseshape import Params
 from sparseshape import evaluation as engine
 from sparseshape.evaluation import tasks
+from sparseshape.evaluation.augment import parse_augment
 from sparseshape.evaluation.cache import StageKeys
 from sparseshape.evaluation.incomplete import make_incomplete
 from sparseshape.evaluation.report import FORMAT
 from sparseshape.evaluation.scoring import Scoring
 from sparseshape.mesh import vertex_components
+from sparseshape.ranking import Ranking
 from tests.core.shapes import make_creature_dataset
 from tests.evaluation.test_incomplete import thin_tube
 
@@ -119,6 +121,29 @@ def test_a_ksvd_only_change_reuses_descriptors_and_cuts(report, dataset, cache):
     assert other.cache_keys["dictionaries"] != report.cache_keys["dictionaries"]
     for method in ("hks_bof", "shape_dna"):  # the baselines saw the very same queries
         assert [q["rank"][method] for q in other.queries] == [q["rank"][method] for q in report.queries]
+
+
+def test_augmented_dictionaries_and_query_expansion_re_rank_the_same_queries(report, dataset, cache):
+    stages = ("descriptors", "query-descriptors", "dictionaries")
+    before = {stage: len(list(cache.rglob(f"{stage}/*.npz"))) for stage in stages}
+    augmented = engine.run_evaluation(
+        dataset, FAST, kinds=("holes", "complete"), strengths=(1,), cache_dir=cache, resamples=100,
+        augment=(("holes", 1),), ranking=Ranking(expansion=2),
+    )
+    after = {stage: len(list(cache.rglob(f"{stage}/*.npz"))) for stage in stages}
+    assert augmented.settings["augment"] == ["holes:1"]
+    assert augmented.settings["ranking"]["expansion"] == 2
+    # one partial version per library shape, cut with its own seed (not a query of this draw), and one
+    # dictionary learned from both; the library's own descriptors are reused
+    assert after["query-descriptors"] == before["query-descriptors"] + 9
+    assert after["dictionaries"] == before["dictionaries"] + 9
+    assert after["descriptors"] == before["descriptors"]
+    full = {q["id"]: q for q in report.queries}
+    for q in augmented.queries:  # the same queries; the baselines rank them as before
+        assert q["rank"]["hks_bof"] == full[q["id"]]["rank"]["hks_bof"]
+    with pytest.raises(ValueError, match="KIND:STRENGTH"):
+        parse_augment(["holes:4"])
+    assert parse_augment(["cuts:2", "holes:1"]) == (("cuts", 2), ("holes", 1))
 
 
 def test_a_subset_run_pairs_with_the_full_run(report, dataset, cache):
