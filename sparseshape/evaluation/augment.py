@@ -9,7 +9,7 @@ what its own parts look like when the rest is missing.
 No query can profit from its own source: every query is ranked with its source left out, so its source's
 (augmented) dictionary never counts. The versions are cut with their own seeds (`AUGMENT_SEED_OFFSET` beyond the
 run's seed), never a draw's queries, and their descriptors cached as a query's are
-(no baseline features: no baseline is augmented).
+(`tasks.query_descriptors`; no baseline features: no baseline is augmented).
 """
 
 from __future__ import annotations
@@ -19,8 +19,8 @@ from collections.abc import Sequence
 import numpy as np
 
 from sparseshape.errors import ShapeError
-from sparseshape.evaluation.cache import StageKeys, cache_file, cut_key, entry_key, load, save
-from sparseshape.evaluation.tasks import PARTIAL_KINDS, QueryJob, _describe, _Levels
+from sparseshape.evaluation.cache import StageKeys, cut_key
+from sparseshape.evaluation.tasks import PARTIAL_KINDS, QueryJob, _Levels, query_descriptors
 from sparseshape.pipeline import Params
 
 # The versions of a run with seed s are cut with seed s + this: never one of the draws (0, 1, 2, ...) compared.
@@ -40,25 +40,17 @@ def parse_augment(specs: Sequence[str]) -> tuple[tuple[str, int], ...]:
     return tuple(parsed)
 
 
-def augment_task(
-    job_base: QueryJob, versions: tuple[tuple[str, int], ...], params: Params, keys: StageKeys, cache: str | None
-) -> np.ndarray:
-    """The descriptors of one shape's partial versions, stacked (none for a version that cannot be made)."""
+def augment_task(jobs: list[QueryJob], params: Params, keys: StageKeys, cache: str | None) -> np.ndarray:
+    """The descriptors of one shape's partial versions (one job each, one strength), stacked; none for a version
+    that cannot be made."""
     stacked = []
-    for kind, strength in versions:
-        job = QueryJob(
-            path=job_base.path, sha256=job_base.sha256, kind=kind, strengths=(strength,), targets=job_base.targets,
-            n_holes=job_base.n_holes, cut_seed=job_base.cut_seed,
-        )
-        cut_id = cut_key(keys, job.sha256, kind, strength, job.targets, job.n_holes, job.cut_seed)
-        file = cache_file(cache, "query-descriptors", entry_key(keys.descriptors, cut_id))  # as a query's
-        described = load(file)
-        if described is None:
-            try:
-                described = _describe(_Levels(job).get(strength).query_mesh(keep="pieces"), params)
-            except ShapeError:
-                continue
-            save(file, described)
+    for job in jobs:
+        (strength,) = job.strengths
+        cut_id = cut_key(keys, job.sha256, job.kind, strength, job.targets, job.n_holes, job.cut_seed)
+        try:
+            described = query_descriptors(_Levels(job), strength, cut_id, params, keys, cache)
+        except ShapeError:
+            continue
         stacked.append(np.asarray(described["descriptors"]))
     if not stacked:
         return np.zeros((0, params.descriptor_size), dtype=np.float32)

@@ -233,8 +233,8 @@ def run_evaluation(
     keys = StageKeys.of(params)
     with _executor(workers) as pool:
         ranking = ranking or Ranking()
-        run = _Run(pool, params, ranking, keys, None if cache_dir is None else str(cache_dir), progress or _quiet)
-        run.augment = tuple(augment)
+        cache = None if cache_dir is None else str(cache_dir)
+        run = _Run(pool, params, ranking, keys, cache, progress or _quiet, augment=tuple(augment))
         database = _describe_database(run, shapes)
         stack = np.stack([r["dictionary"] for _, r in database]).astype(np.float32)
         if run.augment:
@@ -534,10 +534,12 @@ def _augmented_stack(
     """Every database shape's dictionary learned from its descriptors and its partial versions' (`augment`)."""
     seed = plan.seed + AUGMENT_SEED_OFFSET
     jobs = [
-        replace(_job(shape, "holes", plan), cut_seed=cut_seed(seed, shape.file)) for shape, _ in database
+        [replace(_job(shape, kind, plan), strengths=(strength,), cut_seed=cut_seed(seed, shape.file))
+         for kind, strength in versions]
+        for shape, _ in database
     ]
     with run.timed("augment"):
-        extra = run.map(augment_task, [(job, versions, run.params, run.keys, run.cache) for job in jobs], "augment")
+        extra = run.map(augment_task, [(shape_jobs, run.params, run.keys, run.cache) for shape_jobs in jobs], "augment")
     key = f"{run.keys.dictionaries}-aug-" + hashlib.sha256(
         repr((versions, seed, run.keys.cuts, plan.targets, plan.n_holes)).encode()
     ).hexdigest()[:8]

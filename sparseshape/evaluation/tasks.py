@@ -183,11 +183,11 @@ def _query_stages(
     """The cut's summary, its descriptors and its baseline features: from the cache, or computed and stored."""
     files = {
         "cuts": cache_file(cache, "cuts", entry_key(keys.cuts, cut_id)),
-        "descriptors": cache_file(cache, "query-descriptors", entry_key(keys.descriptors, cut_id)),
         "baselines": cache_file(cache, "query-baselines", entry_key(keys.baselines, cut_id)),
     }
-    summary, described, features = (load(files[stage]) for stage in ("cuts", "descriptors", "baselines"))
-    if summary is None or described is None or features is None:
+    summary, features = load(files["cuts"]), load(files["baselines"])
+    described = query_descriptors(levels, strength, cut_id, params, keys, cache)
+    if summary is None or features is None:
         cut = levels.get(strength)
         if summary is None:
             summary = {
@@ -197,13 +197,23 @@ def _query_stages(
                 "n_vertices": len(cut.vertices),
             }
             save(files["cuts"], summary)
-        if described is None:
-            described = _describe(cut.query_mesh(keep="pieces"), params)
-            save(files["descriptors"], described)
         if features is None:
             features = _baseline_features(cut.query_mesh(keep="largest"), params)
             save(files["baselines"], features)
     return summary, described, features
+
+
+def query_descriptors(
+    levels: _Levels, strength: int, cut_id: str, params: Params, keys: StageKeys, cache: str | None
+) -> dict[str, Any]:
+    """The cut's descriptors as `describe_query` gives them (every piece passed): from the cache, or described and
+    stored."""
+    file = cache_file(cache, "query-descriptors", entry_key(keys.descriptors, cut_id))
+    described = load(file)
+    if described is None:
+        described = _describe(levels.get(strength).query_mesh(keep="pieces"), params)
+        save(file, described)
+    return described
 
 
 def _describe(mesh: Mesh, params: Params) -> dict[str, Any]:
