@@ -1,7 +1,7 @@
 """`python -m bench.capping`: what each cap (fairing x triangulation) costs a partial ~10k-vertex query.
 
 The query is the bumpy sphere of `bench.core` (10,242 vertices) with 4 holes punched to 10, 20 and 30 % missing
-(`sparseshape.evaluation.incomplete`, the evaluation's own holes), its largest piece described by `describe_query`
+(`sparseshape.incomplete`, the evaluation's own holes), its largest piece described by `describe_query`
 under the `robust` preset with each `cap_fairing` and `cap_rings`. The variants are interleaved, repeat by repeat,
 so a machine that slows down mid-run slows all alike; the table gives the median over repeats of the capping stage,
 the eigen solve and the whole description, and the cap's vertices. BLAS is pinned to one thread (one worker core).
@@ -19,7 +19,7 @@ from threadpoolctl import threadpool_limits
 from bench.meshes import bumpy_sphere
 from sparseshape import PRESETS, describe_query
 from sparseshape.capping import CAP_RINGS, FAIRINGS, cap_holes
-from sparseshape.evaluation.incomplete import make_incomplete
+from sparseshape.incomplete import make_incomplete
 from sparseshape.mesh import clean_mesh
 
 

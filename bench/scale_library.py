@@ -10,7 +10,7 @@ the 100k library is a prefix of the 1M one:
 1. **real**: the robust dictionary of every shared mesh (400 `watertight07` + 47 `sumner_poses`), described by
    the pipeline exactly as a worker does (`sparseshape.describe`, robust preset);
 2. **perturbed**: ``len(VARIANTS)`` perturbed copies of every mesh (a cut part or punched holes from
-   `sparseshape.evaluation.incomplete`, vertex-clustering decimation, edge-flip remeshing with tangential jitter,
+   `sparseshape.incomplete`, vertex-clustering decimation, edge-flip remeshing with tangential jitter,
    Gaussian noise along the normals; see ``VARIANTS``), each described and learned by the same pipeline;
 3. **padding**: entry j takes base set ``(j - n_base) mod n_base`` (one of 1. and 2., round robin) and learns a
    K-SVD dictionary (the robust preset's K-SVD: greedy coding, unused atoms replaced; compiled here, see
@@ -192,7 +192,7 @@ LOCAL = {"noise": add_noise, "decimate": decimate, "flips": flip_edges}
 
 def perturbed_mesh(mesh, variant: int, seed: int):
     """The ``VARIANTS[variant]`` copy of ``mesh``, cleaned to its largest component as a stored shape is."""
-    from sparseshape.evaluation.incomplete import make_incomplete
+    from sparseshape.incomplete import make_incomplete
     from sparseshape.mesh import clean_mesh
 
     style, strength, local = VARIANTS[variant]
@@ -211,7 +211,7 @@ def perturbed_mesh(mesh, variant: int, seed: int):
 def incomplete_query(mesh, index: int):
     """The incomplete query of mesh ``index``: parts (even) or holes (odd), strength 1-3 by turns, seed
     10_000 + index (library variants use seeds below 10_000), every piece given to ``describe_query``."""
-    from sparseshape.evaluation.incomplete import make_incomplete
+    from sparseshape.incomplete import make_incomplete
 
     style = "parts" if index % 2 == 0 else "holes"
     strength = 1 + (index // 2) % 3
@@ -272,7 +272,7 @@ def _timing_query(spec: int) -> Path:
     from trimesh.remesh import subdivide
 
     from sparseshape import describe_query, load_mesh
-    from sparseshape.evaluation.incomplete import make_incomplete
+    from sparseshape.incomplete import make_incomplete
     from sparseshape.mesh import clean_mesh
 
     position, style = TIMING_QUERIES[spec]

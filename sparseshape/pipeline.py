@@ -6,13 +6,16 @@ from __future__ import annotations
 import hashlib
 import json
 import time
+import warnings
 from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
 
+from sparseshape.budget import apply_vertex_budget
 from sparseshape.capping import CAP_RINGS, FAIRINGS, cap_holes
 from sparseshape.descriptors import SIGNATURES, ihks, pair_basis, sihks, unit_rows, wks
-from sparseshape.errors import InvalidMeshError, SpectrumError
+from sparseshape.errors import InvalidMeshError, ShapeError, SpectrumError
+from sparseshape.incomplete import PARTIAL_KINDS, make_incomplete, parse_kinds
 from sparseshape.mesh import Mesh, grow_mask
 from sparseshape.pieces import Piece, PieceInfo, split_pieces, unused_reason
 from sparseshape.sampling import farthest_point_subset
@@ -25,6 +28,12 @@ ALGORITHM_REVISION = 1
 # A mesh this small has no meaningful spectrum of 100 eigenpairs; reject it rather than describe noise.
 MIN_VERTICES = 20
 
+# A partial version (`Params.augment`) is cut from the shape decimated to at most this many vertices, so that it
+# costs a stored shape of any size about one 3,000-vertex query's description (a 10k-vertex ingest has a 3 s
+# target). The shared meshes the lever was measured on have 1,000-6,058 vertices. Changing it changes the
+# dictionaries of every preset that augments: bump ALGORITHM_REVISION with it.
+VERSION_VERTEX_BUDGET = 3000
+
 # Fields added after results were stored, each with the value that reproduces the code from before it existed. At
 # that value a field is left out of `Params.version`, so the parameter sets of that time keep their version and
 # their stored dictionaries stay valid; at any other value it enters the hash like every field.
@@ -36,6 +45,7 @@ UNVERSIONED_AT = {
     "max_descriptors": None,
     "cap_fairing": "membrane",
     "cap_rings": "uniform",
+    "augment": None,
 }
 
 
@@ -112,6 +122,16 @@ class Params:
         means over descriptors, so with every vertex a densely meshed region outweighs a coarse one of the same
         area; an even subset weighs the surface about evenly, whatever the meshing. The spectrum is still
         computed on the whole mesh. A caller's own ``describe_query(max_descriptors=...)`` bound applies too.
+    augment : str or None
+        Partial versions of a stored shape its dictionary also learns from (not in the paper; issue 13):
+        ``"KIND:STRENGTH"`` items, comma-separated, with KIND ``cuts`` (tips cut off) or ``holes`` (4 holes
+        punched) and STRENGTH 1..3 (10 / 20 / 30 % of the area gone, `sparseshape.incomplete.make_incomplete`),
+        e.g. ``"cuts:2"``; None (the paper, and the behaviour from before the field): its own descriptors only.
+        Each version is cut from the shape itself (decimated to ``VERSION_VERTEX_BUDGET`` vertices), seeded by
+        its content, and described as a query is (`partial_versions`): K-SVD then has atoms for what the shape's
+        own parts look like when the rest is missing, where a partial query's descriptors near its caps are
+        otherwise unlike every complete shape's. Read only by `describe` (the dictionary); a shape's stored
+        descriptors and every query's are unchanged.
     """
 
     preset: str = "paper"
@@ -134,6 +154,7 @@ class Params:
     cap_rings: str = "uniform"
     min_piece_share: float | None = None
     max_descriptors: int | None = None
+    augment: str | None = None
 
     def __post_init__(self) -> None:
         checks = [
@@ -161,6 +182,8 @@ class Params:
         for ok, message in checks:
             if not ok:
                 raise ValueError(f"{message}; got {self}")
+        if self.augment is not None:
+            parse_kinds(self.augment)  # raises on a malformed spec, with the item in the message
 
     @property
     def descriptor_size(self) -> int:
@@ -230,7 +253,8 @@ class ShapeDescription:
     dictionary : ndarray of shape (n_times, n_atoms), float32, or None
         The K-SVD dictionary (None from `describe_query`).
     training_error : float or None
-        Mean squared reconstruction error of the descriptors under their own dictionary.
+        Mean squared reconstruction error of the descriptors K-SVD learned from (with `Params.augment`, those of
+        the partial versions too) under their dictionary.
     eigenvalues : ndarray of shape (k,)
         The spectrum (of the largest piece, for a query in several pieces).
     timings : dict of str to float
@@ -278,6 +302,9 @@ def local_descriptors(eigenvalues: np.ndarray, eigenvectors: np.ndarray, params:
 def describe(mesh: Mesh, params: Params | None = None) -> ShapeDescription:
     """HKS descriptors (`Params.signature`) and the K-SVD dictionary of a database shape.
 
+    The dictionary is learned from the shape's descriptors, and with `Params.augment` from those of its
+    `partial_versions` too (``timings["versions"]``); ``descriptors`` are the shape's own either way.
+
     Raises
     ------
     InvalidMeshError
@@ -287,9 +314,15 @@ def describe(mesh: Mesh, params: Params | None = None) -> ShapeDescription:
     """
     params = params or Params()
     query = describe_query(mesh, params)
+    timings = dict(query.timings)
+    training = query.descriptors
+    if params.augment is not None:
+        started = time.perf_counter()
+        training = np.vstack([training, version_descriptors(mesh, params)])
+        timings["versions"] = time.perf_counter() - started
     started = time.perf_counter()
-    learned = learn_dictionary(query.descriptors, params)
-    timings = dict(query.timings, ksvd=time.perf_counter() - started)
+    learned = learn_dictionary(training, params)
+    timings["ksvd"] = time.perf_counter() - started
     return replace(
         query,
         dictionary=np.asarray(learned.dictionary, dtype=np.float32),
@@ -297,6 +330,50 @@ def describe(mesh: Mesh, params: Params | None = None) -> ShapeDescription:
         ksvd_iterations=int(learned.n_iter),
         timings=timings,
     )
+
+
+def partial_versions(mesh: Mesh, params: Params) -> list[Mesh]:
+    """The partial versions of a stored shape its dictionary learns from (`Params.augment`), as cleaned meshes
+    with every piece, in the order of the spec; none without ``augment``.
+
+    Each is cut from ``mesh`` decimated to at most ``VERSION_VERTEX_BUDGET`` vertices
+    (`sparseshape.budget.apply_vertex_budget`), by `sparseshape.incomplete.make_incomplete` with a seed drawn
+    from the decimated mesh's bytes: the same shape gets the same versions whatever else is stored or in what
+    order it arrived. A version that cannot be cut (a mesh too small) is left out; a cut that missed its target
+    rate by more than the generator's tolerance is kept (it is training data, not a measured query).
+    """
+    if params.augment is None:
+        return []
+    with warnings.catch_warnings():  # the decimation's over_budget and the cut's no_good_cut: both still usable
+        warnings.simplefilter("ignore", RuntimeWarning)
+        base = apply_vertex_budget(mesh, VERSION_VERTEX_BUDGET, band_rings=params.boundary_rings).mesh
+        seed = _content_seed(base)
+        versions = []
+        for kind, strength in parse_kinds(params.augment):
+            try:
+                cut = make_incomplete(base, strength, seed=seed, style=PARTIAL_KINDS[kind])
+                versions.append(cut.query_mesh(keep="pieces"))
+            except ShapeError:
+                continue
+    return versions
+
+
+def version_descriptors(mesh: Mesh, params: Params) -> np.ndarray:
+    """The descriptors of `partial_versions`, each described as a query is (`describe_query`), stacked
+    ``(n, params.descriptor_size)`` float32; a version whose description fails adds none."""
+    stacked = [np.zeros((0, params.descriptor_size), dtype=np.float32)]
+    for version in partial_versions(mesh, params):
+        try:
+            stacked.append(describe_query(version, params).descriptors)
+        except ShapeError:
+            continue
+    return np.vstack(stacked)
+
+
+def _content_seed(mesh: Mesh) -> int:
+    digest = hashlib.sha256(np.ascontiguousarray(mesh.vertices, dtype=np.float64).tobytes())
+    digest.update(np.ascontiguousarray(mesh.faces, dtype=np.int64).tobytes())
+    return int.from_bytes(digest.digest()[:8], "little")
 
 
 def learn_dictionary(descriptors: np.ndarray, params: Params) -> KSVDResult:

@@ -65,7 +65,7 @@ def evaluate(
         typer.Option(
             "--set",
             help="Override one Params field, FIELD=VALUE (repeatable), e.g. --set ksvd_coding=greedy "
-            "--set min_piece_share=0.02 --set cap_holes=false ('none' for None).",
+            "--set min_piece_share=0.02 --set augment=cuts:2 --set cap_holes=false ('none' for None).",
         ),
     ] = None,
     rank: Annotated[
@@ -74,14 +74,6 @@ def evaluate(
             "--rank",
             help="Override one field of how ours ranks (the preset's sparseshape.ranking.Ranking), FIELD=VALUE "
             "(repeatable), e.g. --rank fusion=0 --rank calibration=znorm --rank scope=all --rank trim=0.8.",
-        ),
-    ] = None,
-    augment: Annotated[
-        list[str] | None,
-        typer.Option(
-            "--augment",
-            help="Learn each library dictionary from partial versions of its shape too, KIND:STRENGTH "
-            "(repeatable), e.g. --augment cuts:2 --augment holes:2 (sparseshape.evaluation.augment).",
         ),
     ] = None,
     seed: Annotated[int, typer.Option(help="Seeds the query shapes, their cuts and the bootstrap.")] = 0,
@@ -108,7 +100,6 @@ def evaluate(
 
     from sparseshape import PRESETS
     from sparseshape import evaluation as engine
-    from sparseshape.evaluation.augment import parse_augment
     from sparseshape.ranking import PRESET_RANKINGS
 
     console = Console(stderr=True)
@@ -124,10 +115,6 @@ def evaluate(
         params = replace(params, max_iter=max_iter)
     params = _with_overrides(params, set_ or [])
     ranking = _with_overrides(PRESET_RANKINGS[preset], rank or [], option="--rank")
-    try:
-        augment_versions = parse_augment(augment or [])
-    except ValueError as exc:
-        raise typer.BadParameter(str(exc), param_hint="--augment") from exc
     try:
         engine.read_dataset(dataset_dir)
     except ValueError as exc:
@@ -148,7 +135,6 @@ def evaluate(
             sweep_classes=sweep_subset,
             sweep_max_iter=sweep_max_iter,
             ranking=ranking,
-            augment=augment_versions,
             progress=notify,
         )
     report.command = "sparseshape " + " ".join(shlex.quote(a) for a in sys.argv[1:])
@@ -182,9 +168,14 @@ def _with_overrides(params: Any, assignments: list[str], option: str = "--set") 
             raise typer.BadParameter(
                 f"{assignment!r}: expected FIELD=VALUE with FIELD one of {', '.join(sorted(known))}", param_hint=option
             )
-        current = getattr(params, field_name)
-        if current is None and int in get_args(hints[field_name]):  # an `int | None` field at None
+        current, allowed = getattr(params, field_name), get_args(hints[field_name])
+        if text.lower() == "none" and type(None) in allowed:  # an optional field, at None or not
+            changes[field_name] = None
+            continue
+        if current is None and int in allowed:  # an `int | None` field at None
             current = 0
+        elif current is None and str in allowed:  # a `str | None` field at None (augment)
+            current = ""
         changes[field_name] = _parse_value(text, current, field_name, option)
     if not changes:
         return params

@@ -10,6 +10,7 @@ cuts                 mesh sha256, kind, strength, targets, holes, cut seed; sour
 descriptors          the above (queries) or the mesh sha256 (database); `descriptor_fields` of Params;
                      source of ``DESCRIPTOR_CODE``
 baselines            the above; ``Params.laplacian``; source of ``BASELINE_CODE``
+versions             mesh sha256; the descriptors' key; ``Params.augment``; source of ``VERSION_CODE``
 dictionaries         mesh sha256; the full ``Params.version``; source of ``DICTIONARY_CODE``
 ===================  ==============================================================================================
 
@@ -50,8 +51,10 @@ DESCRIPTOR_FIELDS = (
     "min_piece_share",
     "max_descriptors",
 )
-# What only K-SVD (`pipeline.learn_dictionary`) or scoring reads. n_atoms is also describe_query's lower bound on
-# usable descriptors; the evaluation applies that bound itself to cached descriptors (`tasks.enough_descriptors`).
+# What only K-SVD (`pipeline.learn_dictionary`), the partial versions it learns from beside a shape's own
+# descriptors (`pipeline.version_descriptors`, keyed in their own stage) or scoring reads. n_atoms is also
+# describe_query's lower bound on usable descriptors; the evaluation applies that bound itself to cached
+# descriptors (`tasks.enough_descriptors`).
 DICTIONARY_FIELDS = (
     "n_atoms",
     "sparsity",
@@ -61,12 +64,13 @@ DICTIONARY_FIELDS = (
     "ksvd_coding",
     "ksvd_replacement",
     "coding",
+    "augment",
 )
 # Names only: never change a result.
 LABEL_FIELDS = ("preset",)
 
 # Source files (relative to the `sparseshape` package) each stage's results are computed by.
-_CUT_MODULES = ("errors.py", "mesh.py", "evaluation/incomplete.py")
+_CUT_MODULES = ("errors.py", "mesh.py", "incomplete.py")
 _SPECTRUM_MODULES = ("errors.py", "mesh.py", "spectrum.py", "descriptors.py")
 CUT_CODE = _CUT_MODULES
 DESCRIPTOR_CODE = (
@@ -78,11 +82,12 @@ DESCRIPTOR_CODE = (
     "evaluation/tasks.py",
 )
 BASELINE_CODE = (*_SPECTRUM_MODULES, "bof.py", "evaluation/baselines.py", "evaluation/tasks.py")
-DICTIONARY_CODE = (*DESCRIPTOR_CODE, "sparse.py", "_kernels.py")
+VERSION_CODE = (*DESCRIPTOR_CODE, *_CUT_MODULES, "budget.py")
+DICTIONARY_CODE = (*VERSION_CODE, "sparse.py", "_kernels.py")
 # Everything above: the core digest printed in a report's Software line.
 CODE_MODULES = tuple(
     dict.fromkeys(
-        (*CUT_CODE, *DESCRIPTOR_CODE, *BASELINE_CODE, *DICTIONARY_CODE, "similarity.py", "ranking.py",
+        (*CUT_CODE, *DESCRIPTOR_CODE, *BASELINE_CODE, *VERSION_CODE, *DICTIONARY_CODE, "similarity.py", "ranking.py",
          "evaluation/scoring.py")
     )
 )
@@ -110,6 +115,12 @@ def baseline_key(params: Params) -> str:
     return "b-" + _digest([params.laplacian, code_digest(BASELINE_CODE)])[:12]
 
 
+def version_key(params: Params) -> str:
+    """Short hash of what a shape's partial versions' descriptors depend on: the descriptors' key, the versions
+    asked for (``Params.augment``) and the code that cuts and describes them."""
+    return "v-" + _digest([descriptor_key(params), params.augment, code_digest(VERSION_CODE)])[:12]
+
+
 def dictionary_key(params: Params) -> str:
     """Short hash of what a dictionary depends on: every parameter (``Params.version``) and the code."""
     return f"{params.version}-" + _digest([code_digest(DICTIONARY_CODE)])[:8]
@@ -124,10 +135,12 @@ class StageKeys:
     baselines: str
     dictionaries: str
     cuts: str
+    versions: str
 
     @classmethod
     def of(cls, params: Params) -> StageKeys:
-        return cls(descriptor_key(params), baseline_key(params), dictionary_key(params), code_digest(CUT_CODE))
+        return cls(descriptor_key(params), baseline_key(params), dictionary_key(params), code_digest(CUT_CODE),
+                   version_key(params))
 
 
 def cut_key(

@@ -7,7 +7,7 @@ files named in ``file``). `run_evaluation`:
    each cached by what it depends on, `sparseshape.evaluation.cache`);
 2. makes the queries of three kinds from every database shape (or a seeded ``queries_per_class`` of each class):
    ``cuts`` (parts cut from geodesic tips) and ``holes`` (`N_HOLES` holes punched, every remaining piece kept),
-   each at strengths 1..3 (10 / 20 / 30 % of the area missing, `sparseshape.evaluation.incomplete`), and
+   each at strengths 1..3 (10 / 20 / 30 % of the area missing, `sparseshape.incomplete`), and
    ``complete`` (the shape itself against all the others);
 3. ranks the database for every query with ours (sparse reconstruction error, eq. 9, every query described once
    and scored with ``score_many`` against the stacked dictionaries), HKS bag-of-features and Shape-DNA;
@@ -39,20 +39,18 @@ from threadpoolctl import threadpool_limits
 
 from sparseshape import bof, calibration
 from sparseshape.evaluation import baselines, measures, metrics
-from sparseshape.evaluation.augment import AUGMENT_SEED_OFFSET, augment_task
 from sparseshape.evaluation.cache import StageKeys, code_digest, dictionary_key
-from sparseshape.evaluation.incomplete import DEFAULT_TARGETS, N_HOLES
 from sparseshape.evaluation.intervals import RESAMPLES
 from sparseshape.evaluation.measures import KINDS, MODES, PARTIAL, query_id
 from sparseshape.evaluation.report import METHODS, EvaluationReport
 from sparseshape.evaluation.scoring import Scoring, score_task
 from sparseshape.evaluation.tasks import (
-    PARTIAL_KINDS,
     QueryJob,
     database_task,
     dictionary_task,
     query_task,
 )
+from sparseshape.incomplete import DEFAULT_TARGETS, N_HOLES, PARTIAL_KINDS
 from sparseshape.pipeline import Params
 from sparseshape.ranking import Ranking, calibrate, calibration_stats, expanded, fuse, symmetrised
 
@@ -122,7 +120,6 @@ class _Run:
     notify: Progress
     failures: list[dict[str, str]] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
-    augment: tuple[tuple[str, int], ...] = ()
 
     def map(self, fn: Callable[..., Any], tasks: list[tuple], stage: str) -> list[Any]:
         return _run(self.pool, fn, tasks, stage, self.notify)
@@ -172,7 +169,6 @@ def run_evaluation(
     sweep_classes: int | None = None,
     sweep_max_iter: int | None = None,
     ranking: Ranking | None = None,
-    augment: Sequence[tuple[str, int]] = (),
     progress: Progress | None = None,
 ) -> EvaluationReport:
     """Evaluate retrieval on a labelled folder; see the module docstring for what is measured.
@@ -213,9 +209,6 @@ def run_evaluation(
         How ours ranks (`sparseshape.ranking`; default: raw eq. 9). Calibration statistics come from the complete
         shapes' distance matrix, each query's own source and each dictionary's own shape left out (a library
         sample of every other shape, all of its descriptors).
-    augment : sequence of (kind, strength)
-        Learn each database shape's dictionary from its own descriptors and those of one partial version of it
-        per item (`sparseshape.evaluation.augment`); empty: its own descriptors only (the method).
     progress : callable, optional
         ``progress(stage, done, total)`` after each unit of work.
 
@@ -234,11 +227,9 @@ def run_evaluation(
     with _executor(workers) as pool:
         ranking = ranking or Ranking()
         cache = None if cache_dir is None else str(cache_dir)
-        run = _Run(pool, params, ranking, keys, cache, progress or _quiet, augment=tuple(augment))
+        run = _Run(pool, params, ranking, keys, cache, progress or _quiet)
         database = _describe_database(run, shapes)
         stack = np.stack([r["dictionary"] for _, r in database]).astype(np.float32)
-        if run.augment:
-            stack = _augmented_stack(run, database, plan, run.augment)
         vocabulary = baselines.learn_vocabulary([r["hks"] for _, r in database], seed=seed)
         db_bof = np.stack([baselines.bag_of_features(r["hks"], vocabulary) for _, r in database])
         db_dna = np.stack([r["dna"] for _, r in database])
@@ -528,29 +519,6 @@ def library_calibrator(complete: np.ndarray, hashes: Sequence[str], ranking: Ran
     return against_library
 
 
-def _augmented_stack(
-    run: _Run, database: list[Described], plan: _Plan, versions: tuple[tuple[str, int], ...]
-) -> np.ndarray:
-    """Every database shape's dictionary learned from its descriptors and its partial versions' (`augment`)."""
-    seed = plan.seed + AUGMENT_SEED_OFFSET
-    jobs = [
-        [replace(_job(shape, kind, plan), strengths=(strength,), cut_seed=cut_seed(seed, shape.file))
-         for kind, strength in versions]
-        for shape, _ in database
-    ]
-    with run.timed("augment"):
-        extra = run.map(augment_task, [(shape_jobs, run.params, run.keys, run.cache) for shape_jobs in jobs], "augment")
-    key = f"{run.keys.dictionaries}-aug-" + hashlib.sha256(
-        repr((versions, seed, run.keys.cuts, plan.targets, plan.n_holes)).encode()
-    ).hexdigest()[:8]
-    tasks = [
-        (np.vstack([r["descriptors"], more]), run.params, key, run.cache, shape.sha256)
-        for (shape, r), more in zip(database, extra, strict=True)
-    ]
-    with run.timed("augmented dictionaries"):
-        return np.stack(run.map(dictionary_task, tasks, "augmented dictionaries")).astype(np.float32)
-
-
 def _score(run: _Run, stack: np.ndarray, descriptor_sets: list[np.ndarray], stage: str) -> np.ndarray:
     chunk = max(1, min(8, len(descriptor_sets) // 16 or 1))
     tasks = [
@@ -677,7 +645,7 @@ def _assemble_report(
             "dictionaries": run.keys.dictionaries,
             "cuts": run.keys.cuts,
         },
-        settings=_settings(plan, records, workers, run.ranking, run.augment),
+        settings=_settings(plan, records, workers, run.ranking),
         missing_rates=measures.missing_summary(records, plan.partial, plan.strengths),
         pieces={kind: measures.pieces_summary(records, kind, plan.strengths) for kind in plan.partial},
         hit_rates={
@@ -704,9 +672,7 @@ def _assemble_report(
     )
 
 
-def _settings(
-    plan: _Plan, records: list[dict[str, Any]], workers: int, ranking: Ranking, augment: tuple = ()
-) -> dict[str, Any]:
+def _settings(plan: _Plan, records: list[dict[str, Any]], workers: int, ranking: Ranking) -> dict[str, Any]:
     sources = sorted({q["file"] for q in records if q["kind"] in PARTIAL})
     return {
         "sources": "every shape" if plan.per_class is None else f"{plan.per_class} shape(s) per class, seeded",
@@ -720,7 +686,6 @@ def _settings(
         "cut_styles": {kind: PARTIAL_KINDS[kind] for kind in plan.partial},
         "seed": plan.seed,
         "ranking": asdict(ranking),
-        "augment": [f"{kind}:{strength}" for kind, strength in augment],
         "workers": workers,
         "headline": "leave_one_out",
         "intervals": {

@@ -21,13 +21,10 @@ from sparseshape import pipeline
 from sparseshape.errors import ShapeError
 from sparseshape.evaluation import baselines
 from sparseshape.evaluation.cache import StageKeys, cache_file, cut_key, entry_key, load, save
-from sparseshape.evaluation.incomplete import IncompleteShape, incomplete_levels
 from sparseshape.evaluation.scoring import Scoring
+from sparseshape.incomplete import PARTIAL_KINDS, IncompleteShape, incomplete_levels
 from sparseshape.mesh import Mesh, load_mesh
-from sparseshape.pipeline import Params, describe_query
-
-# The evaluation's partial query kinds and the `make_incomplete` style that makes each.
-PARTIAL_KINDS = {"cuts": "parts", "holes": "holes"}
+from sparseshape.pipeline import Params, describe_query, version_descriptors
 
 
 @dataclass(frozen=True)
@@ -44,21 +41,38 @@ class QueryJob:
 
 
 def database_task(path: str, sha256: str, params: Params, keys: StageKeys, cache: str | None) -> dict[str, Any]:
-    """Descriptors, dictionary and baseline features of one database shape (an ``error`` entry when it fails)."""
-    mesh: Mesh | None = None
+    """Descriptors, dictionary and baseline features of one database shape (an ``error`` entry when it fails).
+
+    The dictionary is `sparseshape.pipeline.describe`'s: learned from the shape's descriptors and, with
+    ``params.augment``, those of its partial versions (`sparseshape.pipeline.version_descriptors`, cached).
+    """
+    loaded: list[Mesh] = []
+
+    def mesh() -> Mesh:  # loaded once, and only by a stage the cache does not hold
+        if not loaded:
+            loaded.append(load_mesh(path))
+        return loaded[0]
+
     try:
         described = load(cache_file(cache, "descriptors", entry_key(keys.descriptors, sha256)))
         if described is None:
-            mesh = load_mesh(path)
-            described = _describe(mesh, params)
+            described = _describe(mesh(), params)
             save(cache_file(cache, "descriptors", entry_key(keys.descriptors, sha256)), described)
         problem = enough_descriptors(len(described["descriptors"]), params)
         if problem:
             return {"error": problem}
-        learned = _learned(described["descriptors"], params, keys.dictionaries, cache, sha256)
+        training = described["descriptors"]
+        if params.augment is not None:
+            file = cache_file(cache, "version-descriptors", entry_key(keys.versions, sha256))
+            versions = load(file)
+            if versions is None:
+                versions = {"descriptors": version_descriptors(mesh(), params)}
+                save(file, versions)
+            training = np.vstack([training, versions["descriptors"]])
+        learned = _learned(training, params, keys.dictionaries, cache, sha256)
         features = load(cache_file(cache, "baselines", entry_key(keys.baselines, sha256)))
         if features is None:
-            features = _baseline_features(mesh or load_mesh(path), params)
+            features = _baseline_features(mesh(), params)
             save(cache_file(cache, "baselines", entry_key(keys.baselines, sha256)), features)
     except ShapeError as exc:
         return {"error": exc.message}

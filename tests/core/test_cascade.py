@@ -12,7 +12,7 @@ from threadpoolctl import threadpool_limits
 
 from sparseshape import PRESETS, describe, describe_query, score_many
 from sparseshape.cascade import CascadeParams, QuerySample, coarse_scores, coarse_to_fine, sample_query
-from sparseshape.evaluation.incomplete import make_incomplete
+from sparseshape.incomplete import make_incomplete
 from sparseshape.pipeline import learn_dictionary
 from sparseshape.similarity import top_k
 from tests.core.shapes import make_creature_set

@@ -1,5 +1,6 @@
 """A small end-to-end evaluation on procedural creatures: three kinds of queries, intervals, caching, pairing."""
 
+import hashlib
 import json
 import subprocess
 import sys
@@ -9,18 +10,17 @@ import numpy as np
 import pytest
 import trimesh
 
-from sparseshape import Params
+from sparseshape import Params, describe, load_mesh
 from sparseshape import evaluation as engine
 from sparseshape.evaluation import tasks
-from sparseshape.evaluation.augment import parse_augment
-from sparseshape.evaluation.cache import StageKeys
-from sparseshape.evaluation.incomplete import make_incomplete
+from sparseshape.evaluation.cache import StageKeys, cache_file, entry_key, load
 from sparseshape.evaluation.report import FORMAT
 from sparseshape.evaluation.scoring import Scoring
+from sparseshape.incomplete import make_incomplete
 from sparseshape.mesh import vertex_components
 from sparseshape.ranking import Ranking
 from tests.core.shapes import make_creature_dataset
-from tests.evaluation.test_incomplete import thin_tube
+from tests.core.test_incomplete import thin_tube
 
 FAST = Params(max_iter=30)
 
@@ -124,26 +124,32 @@ def test_a_ksvd_only_change_reuses_descriptors_and_cuts(report, dataset, cache):
 
 
 def test_augmented_dictionaries_and_query_expansion_re_rank_the_same_queries(report, dataset, cache):
-    stages = ("descriptors", "query-descriptors", "dictionaries")
+    stages = ("descriptors", "query-descriptors", "version-descriptors", "dictionaries")
     before = {stage: len(list(cache.rglob(f"{stage}/*.npz"))) for stage in stages}
+    augmented_params = replace(FAST, augment="holes:1")
     augmented = engine.run_evaluation(
-        dataset, FAST, kinds=("holes", "complete"), strengths=(1,), cache_dir=cache, resamples=100,
-        augment=(("holes", 1),), ranking=Ranking(expansion=2),
+        dataset, augmented_params, kinds=("holes", "complete"), strengths=(1,), cache_dir=cache, resamples=100,
+        ranking=Ranking(expansion=2),
     )
     after = {stage: len(list(cache.rglob(f"{stage}/*.npz"))) for stage in stages}
-    assert augmented.settings["augment"] == ["holes:1"]
+    assert augmented.params["augment"] == "holes:1"
     assert augmented.settings["ranking"]["expansion"] == 2
-    # one partial version per library shape, cut with its own seed (not a query of this draw), and one
-    # dictionary learned from both; the library's own descriptors are reused
-    assert after["query-descriptors"] == before["query-descriptors"] + 9
+    # the core's partial versions of each library shape, cached once each, and one dictionary learned from them
+    # and the shape's own descriptors (reused); no query is described afresh
+    assert after["version-descriptors"] == before["version-descriptors"] + 9
     assert after["dictionaries"] == before["dictionaries"] + 9
     assert after["descriptors"] == before["descriptors"]
+    assert after["query-descriptors"] == before["query-descriptors"]
     full = {q["id"]: q for q in report.queries}
     for q in augmented.queries:  # the same queries; the baselines rank them as before
         assert q["rank"]["hks_bof"] == full[q["id"]]["rank"]["hks_bof"]
-    with pytest.raises(ValueError, match="KIND:STRENGTH"):
-        parse_augment(["holes:4"])
-    assert parse_augment(["cuts:2", "holes:1"]) == (("cuts", 2), ("holes", 1))
+    # the dictionary the evaluation scored with is the one `describe` gives a worker for the same file
+    shape = sorted((dataset / "meshes").iterdir())[0]
+    key = entry_key(StageKeys.of(augmented_params).dictionaries, hashlib.sha256(shape.read_bytes()).hexdigest())
+    cached = load(cache_file(str(cache), "dictionaries", key))
+    described = describe(load_mesh(shape), augmented_params)
+    assert "versions" in described.timings
+    np.testing.assert_array_equal(cached["dictionary"], described.dictionary)
 
 
 def test_a_subset_run_pairs_with_the_full_run(report, dataset, cache):
@@ -288,10 +294,15 @@ def test_without_min_piece_share_a_query_in_pieces_is_described_as_its_largest_p
 
 
 def test_set_parses_a_none_defaulted_field_as_its_declared_type():
-    pytest.importorskip("typer")
+    typer = pytest.importorskip("typer")
     from app.cli.evaluate import _with_overrides
 
     params = _with_overrides(Params(), ["max_descriptors=1000", "min_piece_share=0.02"])
     assert params.max_descriptors == 1000 and isinstance(params.max_descriptors, int)  # farthest_point_subset needs int
     assert params.min_piece_share == 0.02
     assert _with_overrides(params, ["max_descriptors=none"]).max_descriptors is None
+    augmented = _with_overrides(params, ["augment=cuts:2,holes:1"])
+    assert augmented.augment == "cuts:2,holes:1"
+    assert _with_overrides(augmented, ["augment=none"]).augment is None
+    with pytest.raises(typer.BadParameter, match="KIND:STRENGTH"):
+        _with_overrides(params, ["augment=holes:4"])

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.sparse.csgraph import connected_components
 
-from sparseshape.evaluation.incomplete import make_incomplete, make_incomplete_series
+from sparseshape.incomplete import make_incomplete, make_incomplete_series
 from sparseshape.mesh import clean_mesh, triangle_areas, vertex_adjacency
 from tests.core.shapes import make_creature
 

@@ -14,6 +14,8 @@ from sparseshape.errors import InvalidMeshError
 from sparseshape.mesh import Mesh, boundary_vertex_mask, clean_mesh, triangle_areas
 
 STYLES = ("parts", "holes")
+# The kinds of partial query the evaluation cuts (and `Params.augment` names), and the style that makes each.
+PARTIAL_KINDS = {"cuts": "parts", "holes": "holes"}
 DEFAULT_TARGETS = (0.10, 0.20, 0.30)
 # Holes punched per query ("holes" style); every strength grows the same holes.
 N_HOLES = 4
@@ -82,6 +84,24 @@ class IncompleteShape:
         """The shape as a cleaned mesh: every piece (``keep="pieces"``, what `describe_query` is given, which then
         decides by ``Params.min_piece_share`` which pieces it describes), or the largest one (``"largest"``)."""
         return clean_mesh(self.vertices, self.faces, keep=keep)
+
+
+def parse_kinds(spec: str) -> tuple[tuple[str, int], ...]:
+    """``"cuts:2,holes:2"`` -> ``(("cuts", 2), ("holes", 2))``: kinds of `PARTIAL_KINDS` at strengths 1..3.
+
+    Raises
+    ------
+    ValueError
+        An item is not ``KIND:STRENGTH`` with a known kind and a strength of 1, 2 or 3.
+    """
+    parsed = []
+    for item in spec.split(","):
+        kind, _, strength = item.strip().partition(":")
+        if kind not in PARTIAL_KINDS or strength not in ("1", "2", "3"):
+            raise ValueError(f"each item is KIND:STRENGTH with KIND in {sorted(PARTIAL_KINDS)} and STRENGTH in "
+                             f"1..3, comma-separated; got {item.strip()!r} in {spec!r}")
+        parsed.append((kind, int(strength)))
+    return tuple(parsed)
 
 
 def make_incomplete(

@@ -1,0 +1,72 @@
+"""Params.augment: the partial versions of a stored shape its dictionary also learns from."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import trimesh
+
+from sparseshape import Params, describe, describe_query
+from sparseshape.incomplete import parse_kinds
+from sparseshape.mesh import clean_mesh
+from sparseshape.pipeline import VERSION_VERTEX_BUDGET, partial_versions, version_descriptors
+from tests.core.shapes import make_creature
+
+FAST = Params(max_iter=20, cap_holes=True)
+
+
+@pytest.fixture(scope="module")
+def shape():
+    return make_creature("quadruped", pose_seed=3, subdivisions=3)
+
+
+def test_a_version_is_the_shape_with_a_fifth_cut_from_its_tips(shape):
+    (version,) = partial_versions(shape, replace(FAST, augment="cuts:2"))
+    missing = 1.0 - version.area / shape.area
+    assert 0.17 < missing < 0.23  # strength 2: two tips cut, 20 % of the area gone
+    assert version.boundary_vertices.any() and version.n_vertices < shape.n_vertices
+    assert partial_versions(shape, FAST) == []  # no augment, no versions
+
+
+def test_versions_depend_on_the_shape_only(shape):
+    params = replace(FAST, augment="cuts:2,holes:1")
+    first = partial_versions(shape, params)
+    again = partial_versions(shape, params)
+    assert len(first) == 2
+    for a, b in zip(first, again, strict=True):  # the same shape: the same cuts, whatever ran in between
+        assert a.vertices.tobytes() == b.vertices.tobytes() and a.faces.tobytes() == b.faces.tobytes()
+    assert first[0].n_faces != first[1].n_faces  # a cut and holes: two different versions
+
+
+def test_a_large_shape_is_cut_from_its_decimation(shape):
+    sphere = trimesh.creation.icosphere(subdivisions=5)  # 10,242 vertices
+    big = clean_mesh(sphere.vertices * [1.0, 0.5, 2.0], sphere.faces)
+    (version,) = partial_versions(big, replace(FAST, augment="holes:2"))
+    assert version.n_vertices <= VERSION_VERTEX_BUDGET
+
+
+def test_describe_learns_from_the_versions_and_keeps_its_own_descriptors(shape):
+    plain = describe(shape, FAST)
+    augmented = describe(shape, replace(FAST, augment="cuts:2"))
+    np.testing.assert_array_equal(augmented.descriptors, plain.descriptors)  # what is stored for the shape
+    assert not np.allclose(augmented.dictionary, plain.dictionary)  # what it learned from changed
+    assert "versions" in augmented.timings and "versions" not in plain.timings
+    extra = version_descriptors(shape, replace(FAST, augment="cuts:2"))
+    (version,) = partial_versions(shape, replace(FAST, augment="cuts:2"))
+    np.testing.assert_array_equal(extra, describe_query(version, FAST).descriptors)  # described as a query is
+
+
+def test_a_shape_too_small_to_cut_has_no_versions_and_still_describes():
+    tiny = trimesh.creation.icosahedron()
+    mesh = clean_mesh(tiny.vertices, tiny.faces)
+    params = Params(max_iter=5, n_eigenpairs=8, n_atoms=4, augment="holes:3")
+    assert version_descriptors(mesh, params).shape == (0, params.descriptor_size)
+
+
+def test_the_spec_is_checked_with_the_bad_item_named():
+    assert parse_kinds("cuts:2, holes:1") == (("cuts", 2), ("holes", 1))
+    for bad in ("holes:4", "cuts", "tips:1", "cuts:2,", ""):
+        with pytest.raises(ValueError, match="KIND:STRENGTH"):
+            Params(augment=bad)
+    assert Params(augment=None).version == Params().version  # the behaviour from before the field
+    assert Params(augment="cuts:2").version not in (Params().version, Params(augment="cuts:1").version)
