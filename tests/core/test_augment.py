@@ -11,6 +11,7 @@ from sparseshape.incomplete import parse_kinds
 from sparseshape.mesh import clean_mesh
 from sparseshape.pipeline import VERSION_VERTEX_BUDGET, partial_versions, version_descriptors
 from tests.core.shapes import make_creature
+from tests.core.test_incomplete import thin_tube
 
 FAST = Params(max_iter=20, cap_holes=True)
 
@@ -70,3 +71,27 @@ def test_the_spec_is_checked_with_the_bad_item_named():
             Params(augment=bad)
     assert Params(augment=None).version == Params().version  # the behaviour from before the field
     assert Params(augment="cuts:2").version not in (Params().version, Params(augment="cuts:1").version)
+
+
+def _grid(n=20):
+    """An open, flat square: every cut starts at an existing boundary."""
+    xs, ys = np.meshgrid(np.linspace(0, 1, n), np.linspace(0, 1, n))
+    vertices = np.column_stack([xs.ravel(), ys.ravel(), np.zeros(n * n)])
+    index = np.arange(n * n).reshape(n, n)
+    a, b, c, d = index[:-1, :-1].ravel(), index[:-1, 1:].ravel(), index[1:, :-1].ravel(), index[1:, 1:].ravel()
+    return vertices, np.vstack([np.column_stack([a, b, d]), np.column_stack([a, d, c])])
+
+
+@pytest.mark.parametrize("build", [
+    lambda: _grid(),  # open
+    lambda: (thin_tube(length=3.0).vertices, thin_tube(length=3.0).faces),  # a hole anywhere splits it
+    lambda: (trimesh.creation.box().vertices, trimesh.creation.box().faces),  # 12 faces: too small to cut
+    lambda: (trimesh.creation.cylinder(radius=1.0, height=0.01, sections=64).vertices,
+             trimesh.creation.cylinder(radius=1.0, height=0.01, sections=64).faces),  # slivers, a disc
+], ids=["open-plate", "thin-tube", "box", "flat-cylinder"])
+def test_odd_shapes_either_get_versions_or_describe_without_them(build):
+    vertices, faces = build()
+    mesh = clean_mesh(vertices, faces)
+    params = replace(FAST, n_eigenpairs=min(30, mesh.n_vertices - 2), n_atoms=4, augment="cuts:3,holes:3")
+    extra = version_descriptors(mesh, params)  # never raises: a version that cannot be made is left out
+    assert extra.shape[1] == params.descriptor_size and np.isfinite(extra).all()
