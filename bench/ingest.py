@@ -1,8 +1,9 @@
 """`python -m bench.ingest`: ingestion per stage, worker scaling with and without thread pinning, search over HTTP.
 
-1. Per-stage seconds of `describe` (load+clean, Laplacian, eigenpairs, I-HKS, K-SVD) for ~5k/10k/15k/30k-vertex
-   meshes (`bench.meshes.mesh_of_size`), on one core (BLAS and numba pinned to one thread), under each preset:
-   `paper` (K-SVD's fixed 1,000 iterations) and `robust` (the service's default: hole capping, 50 iterations).
+1. Per-stage seconds of `describe` (load+clean, Laplacian, eigenpairs, I-HKS, partial versions, K-SVD) for
+   ~5k/10k/15k/30k-vertex meshes (`bench.meshes.mesh_of_size`), on one core (BLAS and numba pinned to one thread),
+   under each preset: `paper` (K-SVD's fixed 1,000 iterations) and `robust` (the service's default: hole capping,
+   50 iterations, one partial version of the shape learned too).
 2. Throughput (shapes/minute) of 1 and 2 worker processes describing a batch, with the native thread pools pinned
    to one thread per process (what `app.runtime` does) and not pinned (library defaults).
 3. `POST /v1/search` over HTTP on localhost: a ~10k-vertex query against 1,200 ready shapes inserted directly
@@ -230,7 +231,7 @@ def main() -> None:
         return
     print(f"# bench.ingest: {result['nproc']} CPUs, load {load_start:.1f} -> {result['load_1min_end']:.1f}")
     if result["stages"]:
-        keys = ["load+clean", "laplacian", "eigenpairs", "descriptors", "ksvd", "total", "cpu_total"]
+        keys = ["load+clean", "laplacian", "eigenpairs", "descriptors", "versions", "ksvd", "total", "cpu_total"]
         print(f"{'preset':>7} {'vertices':>8} {'desc':>6} {'iters':>5} " + " ".join(f"{k:>11}" for k in keys)
               + "   (median s, 1 thread)")
         for r in result["stages"]:

@@ -229,13 +229,18 @@ PRESETS: dict[str, Params] = {
     # [+0.5, +1.2], holes at 30 % +2.5 [+1.4, +3.6]; sumner_poses +0.6 [-0.3, +1.6]. Then the caps' rings thinned
     # with their circumference (half the cap's vertices), three draws: all 8046 queries +0.2 [+0.0, +0.5], Top-1
     # +0.4 [+0.2, +0.7], sumner_poses +1.5 [+0.6, +2.7] (its open faces), watertight07 +0.1 [-0.1, +0.3]; describing
-    # a partial 10k-vertex query 5 % faster at 10 % missing, 30 % at 30 % (`python -m bench.capping`). Each change
+    # a partial 10k-vertex query 5 % faster at 10 % missing, 30 % at 30 % (`python -m bench.capping`).
+    # Then each dictionary also learns one partial version of its shape (`augment`, two tips cut to 20 % missing),
+    # three measurements: the evaluation's own versions at full resolution, seeds 0 / 1: pooled partial Top-3
+    # +2.4 [+1.4, +3.4] / +2.9 [+1.7, +4.2]; the core's (content-seeded, cut from a 3,000-vertex decimation), seed
+    # 0: +2.3 [+1.4, +3.2], Top-1 +2.9 [+1.8, +4.0], watertight07 cuts at 30 % 77.8 -> 84.5 %, no sumner_poses
+    # query lost, complete queries unchanged; a 10k-vertex ingest about 0.5 s more. Each change
     # changed its version (r1-5e5677548244 -> r1-a43341858290 -> r1-806f7e61eba9 -> r1-be9c309a53f9 ->
-    # r1-5955440e9ca7 -> r1-d5501a18385b -> r1-38f6b707f7b1 -> r1-b44b2be7284f -> this one): stored shapes need
-    # `sparseshape reindex`.
+    # r1-5955440e9ca7 -> r1-d5501a18385b -> r1-38f6b707f7b1 -> r1-b44b2be7284f -> r1-2164ed4eb90f -> this one):
+    # stored shapes need `sparseshape reindex`.
     "robust": Params(
         preset="robust", cap_holes=True, cap_fairing="biharmonic", cap_rings="adaptive", max_iter=50,
-        signature="sihks+ihks/10", time_window=0.4,
+        signature="sihks+ihks/10", time_window=0.4, augment="cuts:2",
     ),
 }
 

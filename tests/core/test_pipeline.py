@@ -92,7 +92,8 @@ def test_the_old_ksvd_variant_keeps_the_version_it_had_before_the_fields_existed
     """Stored dictionaries are keyed by version: robust's parameters with the keep-better coding and
     near-duplicate replacement of issue 8 still hash to the version robust had before issue 13, and the preset's
     change of coding gave it a new one (its stored shapes are re-described by `sparseshape reindex`)."""
-    uniform_robust = replace(PRESETS["robust"], cap_rings="uniform")
+    assert replace(PRESETS["robust"], augment=None).version == "r1-2164ed4eb90f"  # robust before its versions
+    uniform_robust = replace(PRESETS["robust"], augment=None, cap_rings="uniform")
     assert uniform_robust.version == "r1-b44b2be7284f"  # robust before the adaptive cap rings
     membrane_robust = replace(uniform_robust, cap_fairing="membrane")
     assert membrane_robust.version == "r1-38f6b707f7b1"  # robust before the biharmonic caps
@@ -213,9 +214,11 @@ def test_robust_preset_differs_from_paper_only_where_documented():
     assert (robust.time_window, paper.time_window) == (0.4, 0.1)
     assert robust.cap_fairing == "biharmonic" and paper.cap_fairing == "membrane"
     assert robust.cap_rings == "adaptive" and paper.cap_rings == "uniform"
-    assert replace(robust, preset="paper", cap_holes=False, cap_fairing=paper.cap_fairing, cap_rings=paper.cap_rings,
-                   max_iter=paper.max_iter, signature=paper.signature, time_window=paper.time_window,
-                   ksvd_coding=paper.ksvd_coding, ksvd_replacement=paper.ksvd_replacement) == paper
+    assert robust.augment == "cuts:2" and paper.augment is None
+    assert replace(robust, preset="paper", augment=None, cap_holes=False, cap_fairing=paper.cap_fairing,
+                   cap_rings=paper.cap_rings, max_iter=paper.max_iter, signature=paper.signature,
+                   time_window=paper.time_window, ksvd_coding=paper.ksvd_coding,
+                   ksvd_replacement=paper.ksvd_replacement) == paper
 
 
 def test_preset_versions_are_pinned():
@@ -224,4 +227,4 @@ def test_preset_versions_are_pinned():
     from sparseshape import PRESETS
 
     assert PRESETS["paper"].version == "r1-a37016c47096"
-    assert PRESETS["robust"].version == "r1-2164ed4eb90f"
+    assert PRESETS["robust"].version == "r1-916967a66df5"
