@@ -126,7 +126,8 @@ class Params:
         Partial versions of a stored shape its dictionary also learns from (not in the paper; issue 13):
         ``"KIND:STRENGTH"`` items, comma-separated, with KIND ``cuts`` (tips cut off) or ``holes`` (4 holes
         punched) and STRENGTH 1..3 (10 / 20 / 30 % of the area gone, `sparseshape.incomplete.make_incomplete`),
-        e.g. ``"cuts:2"``; None (the paper, and the behaviour from before the field): its own descriptors only.
+        e.g. ``"cuts:2"`` (a kind may repeat: ``"cuts:2,cuts:2"`` is two different cuts); None (the paper, and
+        the behaviour from before the field): its own descriptors only.
         Each version is cut from the shape itself (decimated to ``VERSION_VERTEX_BUDGET`` vertices), seeded by
         its content, and described as a query is (`partial_versions`): K-SVD then has atoms for what the shape's
         own parts look like when the rest is missing, where a partial query's descriptors near its caps are
@@ -343,8 +344,8 @@ def partial_versions(mesh: Mesh, params: Params) -> list[Mesh]:
 
     Each is cut from ``mesh`` decimated to at most ``VERSION_VERTEX_BUDGET`` vertices
     (`sparseshape.budget.apply_vertex_budget`), by `sparseshape.incomplete.make_incomplete` with a seed drawn
-    from the decimated mesh's bytes: the same shape gets the same versions whatever else is stored or in what
-    order it arrived. A version that cannot be cut (a mesh too small) is left out; a cut that missed its target
+    from the decimated mesh's bytes (plus the item's position in the spec, so ``"cuts:2,cuts:2"`` is two different
+    cuts): the same shape gets the same versions whatever else is stored or in what order it arrived. A version that cannot be cut (a mesh too small) is left out; a cut that missed its target
     rate by more than the generator's tolerance is kept (it is training data, not a measured query).
     """
     if params.augment is None:
@@ -354,9 +355,9 @@ def partial_versions(mesh: Mesh, params: Params) -> list[Mesh]:
         base = apply_vertex_budget(mesh, VERSION_VERTEX_BUDGET, band_rings=params.boundary_rings).mesh
         seed = _content_seed(base)
         versions = []
-        for kind, strength in parse_kinds(params.augment):
-            try:
-                cut = make_incomplete(base, strength, seed=seed, style=PARTIAL_KINDS[kind])
+        for index, (kind, strength) in enumerate(parse_kinds(params.augment)):
+            try:  # item i is cut with seed + i: a kind named twice gives two different versions
+                cut = make_incomplete(base, strength, seed=(seed + index) % 2**64, style=PARTIAL_KINDS[kind])
                 versions.append(cut.query_mesh(keep="pieces"))
             except ShapeError:
                 continue

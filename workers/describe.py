@@ -108,18 +108,23 @@ def warm_up(params: Params) -> float | None:
     The K-SVD kernels are numba functions, compiled on their first call (about 13 s measured on a 2-core machine
     with an empty numba cache; loading them from the cache takes a fraction of a second) -- without this, inside
     the first job, whose stored ``timings.ksvd`` then holds the compilation. Describing a real mesh under the
-    worker's own parameters takes every code path and argument type a job takes; the lazy imports of the spectrum
-    and the mesh code are paid here too.
+    worker's own parameters takes the code paths and argument types a job takes, and a set of two distinct
+    signals the one a mesh need not (K-SVD replacing an unused atom); the lazy imports of the spectrum and the
+    mesh code are paid here too.
     """
     import trimesh
 
     from sparseshape import describe
     from sparseshape.mesh import clean_mesh
+    from sparseshape.pipeline import learn_dictionary
 
     started = time.perf_counter()
     try:
         sphere = trimesh.creation.icosphere(subdivisions=3)  # 642 vertices: above any usual n_eigenpairs
         describe(clean_mesh(np.asarray(sphere.vertices), np.asarray(sphere.faces)), params)
+        # a training set of two distinct signals leaves atoms unused, so K-SVD's replacement kernel is compiled
+        # too: a sphere's descriptors need not call it, a job's may (measured: with `augment`, some do)
+        learn_dictionary(np.repeat(np.eye(params.descriptor_size)[:2], 2 * params.n_atoms, axis=0), params)
     except Exception:
         log.warning("kernel warm-up failed; the first job compiles them", exc_info=True)
         return None

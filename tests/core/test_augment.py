@@ -95,3 +95,10 @@ def test_odd_shapes_either_get_versions_or_describe_without_them(build):
     params = replace(FAST, n_eigenpairs=min(30, mesh.n_vertices - 2), n_atoms=4, augment="cuts:3,holes:3")
     extra = version_descriptors(mesh, params)  # never raises: a version that cannot be made is left out
     assert extra.shape[1] == params.descriptor_size and np.isfinite(extra).all()
+
+
+def test_a_kind_named_twice_is_cut_twice_differently(shape):
+    once = partial_versions(shape, replace(FAST, augment="cuts:2"))
+    twice = partial_versions(shape, replace(FAST, augment="cuts:2,cuts:2"))
+    assert twice[0].vertices.tobytes() == once[0].vertices.tobytes()  # the first item keeps its cut
+    assert twice[1].n_faces != twice[0].n_faces or not np.array_equal(twice[1].vertices, twice[0].vertices)

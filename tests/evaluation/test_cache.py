@@ -5,8 +5,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import trimesh
 
-from sparseshape import PRESETS, Params, describe, describe_query
+from sparseshape import PRESETS, Params, describe, load_mesh
 from sparseshape.evaluation import cache, tasks
 from tests.core.shapes import make_creature
 
@@ -79,15 +80,21 @@ def test_every_module_hashed_into_a_key_exists():
 
 
 @pytest.mark.parametrize("preset", sorted(PRESETS))
-def test_the_evaluations_dictionary_is_describes_dictionary(preset):
-    # the evaluation learns dictionaries from cached descriptors (`pipeline.learn_dictionary`, through
-    # `tasks.learn_dictionary`): for every preset they must be the dictionaries `describe` learns from the mesh
+def test_the_evaluations_dictionary_is_describes_dictionary(preset, tmp_path):
+    # the evaluation's database stage learns dictionaries from cached descriptors (its own and, with `augment`,
+    # its partial versions'): for every preset they must be the dictionaries `describe` learns from the mesh
     params = replace(PRESETS[preset], max_iter=min(PRESETS[preset].max_iter, 40))
     mesh = make_creature("tripod", pose_seed=2, subdivisions=3)
-    described = describe(mesh, params)
-    dictionary, iterations = tasks.learn_dictionary(describe_query(mesh, params).descriptors, params)
-    np.testing.assert_array_equal(dictionary, described.dictionary)
-    assert iterations == described.ksvd_iterations
+    path = tmp_path / "tripod.ply"
+    path.write_bytes(trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).export(file_type="ply"))
+    loaded = load_mesh(path)
+    described = describe(loaded, params)
+    keys = cache.StageKeys.of(params)
+    for cache_dir in (None, str(tmp_path / "cache"), str(tmp_path / "cache")):  # computed, stored, read back
+        entry = tasks.database_task(str(path), "sha", params, keys, cache_dir)
+        np.testing.assert_array_equal(entry["dictionary"], described.dictionary)
+        assert entry["ksvd_iterations"] == described.ksvd_iterations
+    assert ("versions" in described.timings) == (params.augment is not None)
 
 
 def test_entries_round_trip_and_a_torn_file_reads_as_missing(tmp_path):
