@@ -344,9 +344,10 @@ def partial_versions(mesh: Mesh, params: Params) -> list[Mesh]:
 
     Each is cut from ``mesh`` decimated to at most ``VERSION_VERTEX_BUDGET`` vertices
     (`sparseshape.budget.apply_vertex_budget`), by `sparseshape.incomplete.make_incomplete` with a seed drawn
-    from the decimated mesh's bytes (plus the item's position in the spec, so ``"cuts:2,cuts:2"`` is two different
-    cuts): the same shape gets the same versions whatever else is stored or in what order it arrived. A version that cannot be cut (a mesh too small) is left out; a cut that missed its target
-    rate by more than the generator's tolerance is kept (it is training data, not a measured query).
+    from the decimated mesh's bytes (plus the item's position in the spec, so ``"cuts:2,cuts:2"`` is two
+    different cuts): the same shape gets the same versions whatever else is stored or in what order it arrived. A
+    version that cannot be cut (a mesh too small) is left out; a cut that missed its target rate by more than the
+    generator's tolerance is kept (it is training data, not a measured query).
     """
     if params.augment is None:
         return []
