@@ -30,7 +30,7 @@ MIN_VERTICES = 20
 
 # A partial version (`Params.augment`) is cut from the shape decimated to at most this many vertices, so that it
 # costs a stored shape of any size about one 3,000-vertex query's description (a 10k-vertex ingest has a 3 s
-# target). The shared meshes the lever was measured on have 1,000-6,058 vertices. Changing it changes the
+# target). The shared meshes the lever was measured on have 771-6,058 vertices. Changing it changes the
 # dictionaries of every preset that augments: bump ALGORITHM_REVISION with it.
 VERSION_VERTEX_BUDGET = 3000
 

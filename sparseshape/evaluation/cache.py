@@ -87,7 +87,7 @@ DICTIONARY_CODE = (*VERSION_CODE, "sparse.py", "_kernels.py")
 # Everything above: the core digest printed in a report's Software line.
 CODE_MODULES = tuple(
     dict.fromkeys(
-        (*CUT_CODE, *DESCRIPTOR_CODE, *BASELINE_CODE, *VERSION_CODE, *DICTIONARY_CODE, "similarity.py", "ranking.py",
+        (*CUT_CODE, *DESCRIPTOR_CODE, *BASELINE_CODE, *DICTIONARY_CODE, "similarity.py", "ranking.py",
          "evaluation/scoring.py")
     )
 )
