@@ -46,6 +46,7 @@ UNVERSIONED_AT = {
     "cap_fairing": "membrane",
     "cap_rings": "uniform",
     "augment": None,
+    "augment_share": None,
 }
 
 
@@ -133,6 +134,13 @@ class Params:
         own parts look like when the rest is missing, where a partial query's descriptors near its caps are
         otherwise unlike every complete shape's. Read only by `describe` (the dictionary); a shape's stored
         descriptors and every query's are unchanged.
+    augment_share : float in (0, 1) or None
+        The share of K-SVD's training set the partial versions weigh (`training_descriptors`): their rows are
+        repeated or thinned, evenly, to ``augment_share`` of own + versions. None (the behaviour from before the
+        field): their rows as they come, so their share falls with the mesh's resolution, since the own
+        descriptors are one per vertex and the versions are cut from at most ``VERSION_VERTEX_BUDGET`` vertices
+        (0.42 on watertight07's 2,500-vertex meshes, 0.26 on sumner_poses's 6,000, about 0.11 at the service's
+        20,000-vertex budget, where the lever was measured to all but vanish: docs/evaluation.md).
     """
 
     preset: str = "paper"
@@ -156,6 +164,7 @@ class Params:
     min_piece_share: float | None = None
     max_descriptors: int | None = None
     augment: str | None = None
+    augment_share: float | None = None
 
     def __post_init__(self) -> None:
         checks = [
@@ -179,6 +188,7 @@ class Params:
             (self.cap_rings in CAP_RINGS, f"cap_rings must be one of {CAP_RINGS}"),
             (self.max_descriptors is None or self.max_descriptors >= self.n_atoms,
              "max_descriptors must be None or at least n_atoms"),
+            (self.augment_share is None or 0 < self.augment_share < 1, "augment_share must be None or in (0, 1)"),
         ]
         for ok, message in checks:
             if not ok:
@@ -235,13 +245,17 @@ PRESETS: dict[str, Params] = {
     # three measurements: the evaluation's own versions at full resolution, seeds 0 / 1: pooled partial Top-3
     # +2.4 [+1.4, +3.4] / +2.9 [+1.7, +4.2]; the core's (content-seeded, cut from a 3,000-vertex decimation), seed
     # 0: +2.3 [+1.4, +3.2], Top-1 +2.9 [+1.8, +4.0], watertight07 cuts at 30 % 77.8 -> 84.5 %, no sumner_poses
-    # query lost, complete queries unchanged; a 10k-vertex ingest about 0.5 s more. Each change
+    # query lost, complete queries unchanged; a 10k-vertex ingest about 0.5 s more. Then the version weighs half
+    # of K-SVD's training set whatever the mesh's resolution (`augment_share`): as its rows came, its share fell
+    # with the vertex count (0.42 on watertight07, 0.26 on sumner_poses, ~0.11 at the 20,000-vertex budget), and
+    # at 0.11 the lever was all but gone (pooled partial Top-3 0.11 -> 0.5: +2.2 [+1.3, +3.0]; rows as they came
+    # -> 0.5 on these sets: +0.4 [-0.4, +1.1]). Each change
     # changed its version (r1-5e5677548244 -> r1-a43341858290 -> r1-806f7e61eba9 -> r1-be9c309a53f9 ->
-    # r1-5955440e9ca7 -> r1-d5501a18385b -> r1-38f6b707f7b1 -> r1-b44b2be7284f -> r1-2164ed4eb90f -> this one):
-    # stored shapes need `sparseshape reindex`.
+    # r1-5955440e9ca7 -> r1-d5501a18385b -> r1-38f6b707f7b1 -> r1-b44b2be7284f -> r1-2164ed4eb90f ->
+    # r1-916967a66df5 -> this one): stored shapes need `sparseshape reindex`.
     "robust": Params(
         preset="robust", cap_holes=True, cap_fairing="biharmonic", cap_rings="adaptive", max_iter=50,
-        signature="sihks+ihks/10", time_window=0.4, augment="cuts:2",
+        signature="sihks+ihks/10", time_window=0.4, augment="cuts:2", augment_share=0.5,
     ),
 }
 
@@ -324,7 +338,7 @@ def describe(mesh: Mesh, params: Params | None = None) -> ShapeDescription:
     training = query.descriptors
     if params.augment is not None:
         started = time.perf_counter()
-        training = np.vstack([training, version_descriptors(mesh, params)])
+        training = training_descriptors(training, version_descriptors(mesh, params), params)
         timings["versions"] = time.perf_counter() - started
     started = time.perf_counter()
     learned = learn_dictionary(training, params)
@@ -375,6 +389,23 @@ def version_descriptors(mesh: Mesh, params: Params) -> np.ndarray:
         except ShapeError:
             continue
     return np.vstack(stacked)
+
+
+def training_descriptors(own: np.ndarray, versions: np.ndarray, params: Params) -> np.ndarray:
+    """What K-SVD learns a stored shape's dictionary from: its own descriptors and its versions' (`Params.augment`),
+    the versions' rows weighing ``params.augment_share`` of the whole when it is set.
+
+    The rows are repeated or thinned at evenly spaced positions (no randomness: the same shape always gets the
+    same training set); a shape without version rows learns from its own alone.
+    """
+    if len(versions) == 0:
+        return own
+    if params.augment_share is None:
+        return np.vstack([own, versions])
+    share = params.augment_share
+    count = max(1, round(share / (1 - share) * len(own)))
+    positions = (np.arange(count) * len(versions)) // count
+    return np.vstack([own, versions[positions]])
 
 
 def _content_seed(mesh: Mesh) -> int:

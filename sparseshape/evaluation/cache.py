@@ -65,6 +65,7 @@ DICTIONARY_FIELDS = (
     "ksvd_replacement",
     "coding",
     "augment",
+    "augment_share",
 )
 # Names only: never change a result.
 LABEL_FIELDS = ("preset",)

@@ -24,7 +24,7 @@ from sparseshape.evaluation.cache import StageKeys, cache_file, cut_key, entry_k
 from sparseshape.evaluation.scoring import Scoring
 from sparseshape.incomplete import PARTIAL_KINDS, IncompleteShape, incomplete_levels
 from sparseshape.mesh import Mesh, load_mesh
-from sparseshape.pipeline import Params, describe_query, version_descriptors
+from sparseshape.pipeline import Params, describe_query, training_descriptors, version_descriptors
 
 
 @dataclass(frozen=True)
@@ -68,7 +68,7 @@ def database_task(path: str, sha256: str, params: Params, keys: StageKeys, cache
             if versions is None:
                 versions = {"descriptors": version_descriptors(mesh(), params)}
                 save(file, versions)
-            training = np.vstack([training, versions["descriptors"]])
+            training = training_descriptors(training, versions["descriptors"], params)
         learned = _learned(training, params, keys.dictionaries, cache, sha256)
         features = load(cache_file(cache, "baselines", entry_key(keys.baselines, sha256)))
         if features is None:

@@ -9,7 +9,7 @@ import trimesh
 from sparseshape import Params, describe, describe_query
 from sparseshape.incomplete import parse_kinds
 from sparseshape.mesh import clean_mesh
-from sparseshape.pipeline import VERSION_VERTEX_BUDGET, partial_versions, version_descriptors
+from sparseshape.pipeline import VERSION_VERTEX_BUDGET, partial_versions, training_descriptors, version_descriptors
 from tests.core.shapes import make_creature
 from tests.core.test_incomplete import thin_tube
 
@@ -102,3 +102,44 @@ def test_a_kind_named_twice_is_cut_twice_differently(shape):
     twice = partial_versions(shape, replace(FAST, augment="cuts:2,cuts:2"))
     assert twice[0].vertices.tobytes() == once[0].vertices.tobytes()  # the first item keeps its cut
     assert twice[1].n_faces != twice[0].n_faces or not np.array_equal(twice[1].vertices, twice[0].vertices)
+
+
+@pytest.mark.parametrize("n_own", [50, 300, 4000])  # what a coarse, a medium and a dense mesh give
+@pytest.mark.parametrize("share", [0.11, 0.4, 0.5])
+def test_the_versions_weigh_their_share_whatever_the_resolution(n_own, share):
+    rng = np.random.default_rng(n_own)
+    own, versions = rng.random((n_own, 10)), rng.random((120, 10))
+    training = training_descriptors(own, versions, replace(FAST, augment="cuts:2", augment_share=share))
+    np.testing.assert_array_equal(training[:n_own], own)  # the shape's own, every one, first
+    extra = training[n_own:]
+    assert abs(len(extra) / len(training) - share) < 0.01 + 1 / len(training)
+    rows = {r.tobytes() for r in versions}
+    assert all(r.tobytes() in rows for r in extra)  # only version rows, repeated or thinned
+    kept = {r.tobytes() for r in extra}
+    assert len(kept) == min(len(extra), len(versions))  # evenly: no row repeated while another is left out
+    again = training_descriptors(own, versions, replace(FAST, augment="cuts:2", augment_share=share))
+    np.testing.assert_array_equal(again, training)  # no randomness
+
+
+def test_without_a_share_or_versions_the_rows_are_stacked_as_they_come():
+    own, versions = np.ones((30, 10)), np.zeros((7, 10))
+    np.testing.assert_array_equal(training_descriptors(own, versions, FAST), np.vstack([own, versions]))
+    none = np.zeros((0, 10))
+    np.testing.assert_array_equal(training_descriptors(own, none, replace(FAST, augment_share=0.4)), own)
+
+
+def test_the_share_is_checked_and_versioned():
+    for bad in (0.0, 1.0, -0.2, 1.5):
+        with pytest.raises(ValueError, match="augment_share"):
+            Params(augment="cuts:2", augment_share=bad)
+    plain = Params(augment="cuts:2")
+    assert replace(plain, augment_share=None).version == plain.version  # the behaviour from before the field
+    assert replace(plain, augment_share=0.4).version != plain.version
+
+
+def test_describe_learns_from_the_shared_training_set(shape):
+    params = replace(FAST, augment="cuts:2", augment_share=0.4)
+    with_share = describe(shape, params)
+    without = describe(shape, replace(params, augment_share=None))
+    np.testing.assert_array_equal(with_share.descriptors, without.descriptors)
+    assert not np.allclose(with_share.dictionary, without.dictionary)
