@@ -170,6 +170,6 @@ def test_min_piece_share_is_checked_and_versioned_only_when_set():
     # robust's version from before the field existed (robust's own parameters are asserted in test_pipeline)
     old_robust = replace(
         PRESETS["robust"], ksvd_coding="keep-better", ksvd_replacement="unused+duplicates", signature="ihks",
-        time_window=0.1, cap_fairing="membrane", cap_rings="uniform", augment=None,
+        time_window=0.1, cap_fairing="membrane", cap_rings="uniform", augment=None, augment_share=None,
     )
     assert old_robust.version == "r1-5e5677548244"
