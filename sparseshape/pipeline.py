@@ -139,7 +139,7 @@ class Params:
         repeated or thinned, evenly, to ``augment_share`` of own + versions. None (the behaviour from before the
         field): their rows as they come, so their share falls with the mesh's resolution, since the own
         descriptors are one per vertex and the versions are cut from at most ``VERSION_VERTEX_BUDGET`` vertices
-        (0.42 on watertight07's 2,500-vertex meshes, 0.26 on sumner_poses's 6,000, about 0.11 at the service's
+        (0.42 on watertight07's 2,500-vertex meshes, 0.26 on sumner_poses's 6,000, about 0.1 at the service's
         20,000-vertex budget, where the lever was measured to all but vanish: docs/evaluation.md).
     """
 
@@ -247,7 +247,7 @@ PRESETS: dict[str, Params] = {
     # 0: +2.3 [+1.4, +3.2], Top-1 +2.9 [+1.8, +4.0], watertight07 cuts at 30 % 77.8 -> 84.5 %, no sumner_poses
     # query lost, complete queries unchanged; a 10k-vertex ingest about 0.5 s more. Then the version weighs half
     # of K-SVD's training set whatever the mesh's resolution (`augment_share`): as its rows came, its share fell
-    # with the vertex count (0.42 on watertight07, 0.26 on sumner_poses, ~0.11 at the 20,000-vertex budget), and
+    # with the vertex count (0.42 on watertight07, 0.26 on sumner_poses, ~0.1 at the 20,000-vertex budget), and
     # at 0.11 the lever was all but gone (pooled partial Top-3 0.11 -> 0.5: +2.2 [+1.3, +3.0]; rows as they came
     # -> 0.5 on these sets: +0.4 [-0.4, +1.1]). Each change
     # changed its version (r1-5e5677548244 -> r1-a43341858290 -> r1-806f7e61eba9 -> r1-be9c309a53f9 ->
