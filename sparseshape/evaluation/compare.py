@@ -7,7 +7,9 @@ B − A of a measure gets a 95 % interval from the paired data (`sparseshape.eva
 
 * Top-k (partial queries) and NN (complete): Newcombe's hybrid score interval for paired proportions, with the
   discordant counts (queries only A hits, only B hits) it rests on;
-* FT (complete): the paired percentile bootstrap over queries, stratified by set when pooled.
+* FT (complete): the paired percentile bootstrap over queries, stratified by set when pooled;
+* precision among ours' first five results (partial queries, leave-one-out, ``p@5``): the same bootstrap. A
+  graded measure for a set whose Top-3 is at its ceiling; shown, not read by the rule.
 
 The rule (issue 13): **a default changes only when it is better on the pooled queries of both sets and not worse
 beyond the interval on either set.** Here "better" is read as better beyond the interval too — the pooled
@@ -49,7 +51,7 @@ class ComparisonRow:
     set: str
     kind: str  # "cuts", "holes", "partial" (both pooled) or "complete"
     strength: str  # "1", "2", "3", "all"; "-" for complete queries
-    measure: str  # "top3" (or top1/top5), "nn", "ft"
+    measure: str  # "top3" (or top1/top5), "p@5", "nn", "ft"
     first: float
     second: float
     difference: PairedDifference
@@ -136,7 +138,7 @@ def compare_runs(
         notes=notes,
         intervals={
             f"top{k}, nn": "Newcombe (1998) hybrid score interval for paired proportions (method 10), 95 %",
-            "ft": f"paired percentile bootstrap over queries, 95 %, {resamples} resamples, seed {seed}, "
+            "ft, p@5": f"paired percentile bootstrap over queries, 95 %, {resamples} resamples, seed {seed}, "
             "stratified by set when pooled",
         },
     )
@@ -251,6 +253,12 @@ def _rows(
         b = measures.hits([seconds[i] for i in index], method, k, mode)
         difference = paired_proportion_difference(a, b)
         rows.append(ComparisonRow(name, kind, strength, f"top{k}", float(a.mean()), float(b.mean()), difference))
+    graded = method == "ours" and mode == "leave_one_out"
+    if graded and partial and all("top5" in firsts[i] and "top5" in seconds[i] for i in partial):
+        a_p5 = measures.precision_at_5([firsts[i] for i in partial])
+        b_p5 = measures.precision_at_5([seconds[i] for i in partial])
+        p5 = paired_bootstrap_difference(a_p5, b_p5, strata=strata[partial], resamples=how.resamples, seed=how.seed)
+        rows.append(ComparisonRow(name, "partial", "all", "p@5", float(a_p5.mean()), float(b_p5.mean()), p5))
     complete = [i for i, q in enumerate(firsts) if q["kind"] == "complete"]
     if complete:
         a_values = measures.complete_values([firsts[i] for i in complete], method)
@@ -293,15 +301,20 @@ def _verdict(rows: list[ComparisonRow], names: list[str], k: int) -> tuple[str, 
 def _value(value: float, measure: str) -> str:
     if not np.isfinite(value):
         return "–"
-    return f"{100 * value:.1f}" if measure.startswith("top") else f"{value:.3f}"
+    return f"{100 * value:.1f}" if _in_points(measure) else f"{value:.3f}"
 
 
 def _difference(d: PairedDifference, measure: str) -> str:
     if not np.isfinite(d.estimate):
         return "–"
-    if measure.startswith("top"):
+    if _in_points(measure):
         return f"{100 * d.estimate:+.1f} [{100 * d.low:+.1f}, {100 * d.high:+.1f}] pts"
     return f"{d.estimate:+.3f} [{d.low:+.3f}, {d.high:+.3f}]"
+
+
+def _in_points(measure: str) -> bool:
+    """Hit rates and precisions are shown in percentage points; NN and FT as fractions."""
+    return measure.startswith(("top", "p@"))
 
 
 def _nanmean(values: np.ndarray) -> float:

@@ -89,6 +89,13 @@ def complete_row(
     return row
 
 
+def precision_at_5(queries: Sequence[dict[str, Any]]) -> np.ndarray:
+    """Per query, the share of ours' first five results (leave-one-out, the JSON's ``top5``) of its own class: a
+    graded measure where Top-3 is at its ceiling (a query whose first hit is right but whose next four are wrong
+    scores 0.2, not a full hit)."""
+    return np.array([np.mean([label == q["class"] for label in q["top5"]]) for q in queries], dtype=np.float64)
+
+
 def complete_values(queries: Sequence[dict[str, Any]], method: str) -> dict[str, np.ndarray]:
     """Per-query NN (rank 1), FT, ST, E, DCG of complete queries; NaN where a measure is undefined."""
     ranks = np.array([rank_of(q, method) for q in queries], dtype=np.int64)

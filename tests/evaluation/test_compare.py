@@ -126,3 +126,32 @@ def test_a_gain_on_complete_queries_alone_is_adopted_and_named():
     comparison = compare_runs(pairs)
     assert comparison.verdict == "adopt", comparison.reason
     assert "complete ft" in comparison.reason and "partial" not in comparison.reason
+
+
+def with_top5(run, same):
+    """`run` with ours' first five results on every partial query: `same` of them of the query's class."""
+    for q in run.queries:
+        if q["kind"] != "complete":
+            q["top5"] = [q["class"]] * same + ["other"] * (5 - same)
+    return run
+
+
+def test_precision_at_5_is_a_graded_row_the_rule_does_not_read():
+    pairs = [
+        (with_top5(synthetic_run(name, 0.6, seed=s), 2), with_top5(synthetic_run(name, 0.6, seed=s), 4))
+        for name, s in (("set1", 1), ("set2", 2))
+    ]
+    comparison = compare_runs(pairs)
+    graded = [r for r in comparison.rows if r.measure == "p@5"]
+    assert [r.set for r in graded] == ["set1", "set2", "pooled (2 sets)"]
+    for row in graded:  # Top-3 equal on every query, the next results better: only p@5 moves
+        assert (row.first, row.second) == pytest.approx((0.4, 0.8))
+        assert row.difference.estimate == pytest.approx(0.4) and row.difference.low == pytest.approx(0.4)
+    assert comparison.verdict == "no change"
+    assert "| p@5 | 360 | 40.0 | 80.0 | +40.0 [+40.0, +40.0] pts |" in render_comparison(comparison)
+
+
+def test_precision_at_5_needs_every_query_to_carry_its_first_five():
+    a, b = synthetic_run("set1", 0.6, seed=1), with_top5(synthetic_run("set1", 0.6, seed=1), 3)
+    assert not [r for r in compare_runs([(a, b)]).rows if r.measure == "p@5"]
+    assert not [r for r in compare_runs([(b, b)], method="hks_bof").rows if r.measure == "p@5"]
