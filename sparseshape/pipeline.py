@@ -33,6 +33,9 @@ MIN_VERTICES = 20
 # target). The shared meshes the lever was measured on have 771-6,058 vertices. Changing it changes the
 # dictionaries of every preset that augments: bump ALGORITHM_REVISION with it.
 VERSION_VERTEX_BUDGET = 3000
+# `partial_versions`' draw k adds k times this to a shape's content seed (odd and far above an augment spec's item
+# count, so no two (draw, item) pairs share a seed).
+VERSION_DRAW_STRIDE = 7919
 
 # Fields added after results were stored, each with the value that reproduces the code from before it existed. At
 # that value a field is left out of `Params.version`, so the parameter sets of that time keep their version and
@@ -352,7 +355,7 @@ def describe(mesh: Mesh, params: Params | None = None) -> ShapeDescription:
     )
 
 
-def partial_versions(mesh: Mesh, params: Params) -> list[Mesh]:
+def partial_versions(mesh: Mesh, params: Params, draw: int = 0) -> list[Mesh]:
     """The partial versions of a stored shape its dictionary learns from (`Params.augment`), as cleaned meshes
     with every piece, in the order of the spec; none without ``augment``.
 
@@ -362,13 +365,19 @@ def partial_versions(mesh: Mesh, params: Params) -> list[Mesh]:
     different cuts): the same shape gets the same versions whatever else is stored or in what order it arrived. A
     version that cannot be cut (a mesh too small) is left out; a cut that missed its target rate by more than the
     generator's tolerance is kept (it is training data, not a measured query).
+
+    ``draw`` > 0 gives another draw of the versions (the seed moved by ``draw * VERSION_DRAW_STRIDE``), as
+    deterministic as the first. The service always uses draw 0; the evaluation's ``--version-draw`` measures how
+    much of a result is the luck of the draw, which every query of a run shares.
     """
+    if draw < 0:
+        raise ValueError(f"draw must be >= 0, got {draw}")
     if params.augment is None:
         return []
     with warnings.catch_warnings():  # the decimation's over_budget and the cut's no_good_cut: both still usable
         warnings.simplefilter("ignore", RuntimeWarning)
         base = apply_vertex_budget(mesh, VERSION_VERTEX_BUDGET, band_rings=params.boundary_rings).mesh
-        seed = _content_seed(base)
+        seed = (_content_seed(base) + draw * VERSION_DRAW_STRIDE) % 2**64
         versions = []
         for index, (kind, strength) in enumerate(parse_kinds(params.augment)):
             try:  # item i is cut with seed + i: a kind named twice gives two different versions
@@ -379,11 +388,12 @@ def partial_versions(mesh: Mesh, params: Params) -> list[Mesh]:
     return versions
 
 
-def version_descriptors(mesh: Mesh, params: Params) -> np.ndarray:
-    """The descriptors of `partial_versions`, each described as a query is (`describe_query`), stacked
-    ``(n, params.descriptor_size)`` float32; a version whose description fails adds none."""
+def version_descriptors(mesh: Mesh, params: Params, draw: int = 0) -> np.ndarray:
+    """The descriptors of `partial_versions` (``draw`` as there), each described as a query is
+    (`describe_query`), stacked ``(n, params.descriptor_size)`` float32; a version whose description fails adds
+    none."""
     stacked = [np.zeros((0, params.descriptor_size), dtype=np.float32)]
-    for version in partial_versions(mesh, params):
+    for version in partial_versions(mesh, params, draw):
         try:
             stacked.append(describe_query(version, params).descriptors)
         except ShapeError:

@@ -77,6 +77,14 @@ def evaluate(
         ),
     ] = None,
     seed: Annotated[int, typer.Option(help="Seeds the query shapes, their cuts and the bootstrap.")] = 0,
+    version_draw: Annotated[
+        int,
+        typer.Option(
+            min=0,
+            help="With Params.augment: another draw of the database's partial versions (0: the service's), to "
+            "measure their luck, which every query of a run shares.",
+        ),
+    ] = 0,
     resamples: Annotated[int, typer.Option(min=1, help="Bootstrap resamples for NN/FT/ST intervals.")] = 2000,
     sweep: Annotated[bool, typer.Option("--sweep/--no-sweep", help="Sparsity / dictionary-size sweep.")] = False,
     sweep_subset: Annotated[
@@ -136,6 +144,7 @@ def evaluate(
             sweep_max_iter=sweep_max_iter,
             ranking=ranking,
             progress=notify,
+            version_draw=version_draw,
         )
     report.command = "sparseshape " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     report_name = name or (report.dataset if preset == "paper" else f"{report.dataset}-{preset}")

@@ -116,15 +116,19 @@ def baseline_key(params: Params) -> str:
     return "b-" + _digest([params.laplacian, code_digest(BASELINE_CODE)])[:12]
 
 
-def version_key(params: Params) -> str:
+def version_key(params: Params, version_draw: int = 0) -> str:
     """Short hash of what a shape's partial versions' descriptors depend on: the descriptors' key, the versions
-    asked for (``Params.augment``) and the code that cuts and describes them."""
-    return "v-" + _digest([descriptor_key(params), params.augment, code_digest(VERSION_CODE)])[:12]
+    asked for (``Params.augment``), their draw (`sparseshape.pipeline.partial_versions`; draw 0 keys as before
+    draws existed) and the code that cuts and describes them."""
+    draw = [version_draw] if version_draw else []
+    return "v-" + _digest([descriptor_key(params), params.augment, code_digest(VERSION_CODE), *draw])[:12]
 
 
-def dictionary_key(params: Params) -> str:
-    """Short hash of what a dictionary depends on: every parameter (``Params.version``) and the code."""
-    return f"{params.version}-" + _digest([code_digest(DICTIONARY_CODE)])[:8]
+def dictionary_key(params: Params, version_draw: int = 0) -> str:
+    """Short hash of what a dictionary depends on: every parameter (``Params.version``), the versions' draw it
+    learned from (none for draw 0) and the code."""
+    draw = f"-draw{version_draw}" if version_draw else ""
+    return f"{params.version}{draw}-" + _digest([code_digest(DICTIONARY_CODE)])[:8]
 
 
 @dataclass(frozen=True)
@@ -137,11 +141,12 @@ class StageKeys:
     dictionaries: str
     cuts: str
     versions: str
+    version_draw: int = 0  # which draw of the partial versions the database learns from (`partial_versions`)
 
     @classmethod
-    def of(cls, params: Params) -> StageKeys:
-        return cls(descriptor_key(params), baseline_key(params), dictionary_key(params), code_digest(CUT_CODE),
-                   version_key(params))
+    def of(cls, params: Params, version_draw: int = 0) -> StageKeys:
+        return cls(descriptor_key(params), baseline_key(params), dictionary_key(params, version_draw),
+                   code_digest(CUT_CODE), version_key(params, version_draw), version_draw)
 
 
 def cut_key(

@@ -170,6 +170,7 @@ def run_evaluation(
     sweep_max_iter: int | None = None,
     ranking: Ranking | None = None,
     progress: Progress | None = None,
+    version_draw: int = 0,
 ) -> EvaluationReport:
     """Evaluate retrieval on a labelled folder; see the module docstring for what is measured.
 
@@ -211,6 +212,10 @@ def run_evaluation(
         sample of every other shape, all of its descriptors).
     progress : callable, optional
         ``progress(stage, done, total)`` after each unit of work.
+    version_draw : int
+        With ``params.augment``: which draw of the database shapes' partial versions their dictionaries learn from
+        (`sparseshape.pipeline.partial_versions`; 0, the default, is the service's). Every query of a run shares
+        the library's draw, so the paired intervals cannot see its luck; runs with other draws measure it.
 
     Returns
     -------
@@ -223,7 +228,9 @@ def run_evaluation(
     rows = read_dataset(folder)
     shapes = [_Shape(file, label, folder / "meshes" / file, _sha256(folder / "meshes" / file)) for file, label in rows]
     code = code_digest()
-    keys = StageKeys.of(params)
+    if version_draw < 0:
+        raise ValueError(f"version_draw must be >= 0, got {version_draw}")
+    keys = StageKeys.of(params, version_draw)
     with _executor(workers) as pool:
         ranking = ranking or Ranking()
         cache = None if cache_dir is None else str(cache_dir)
@@ -645,7 +652,7 @@ def _assemble_report(
             "dictionaries": run.keys.dictionaries,
             "cuts": run.keys.cuts,
         },
-        settings=_settings(plan, records, workers, run.ranking),
+        settings=_settings(plan, records, workers, run.ranking, run.keys.version_draw),
         missing_rates=measures.missing_summary(records, plan.partial, plan.strengths),
         pieces={kind: measures.pieces_summary(records, kind, plan.strengths) for kind in plan.partial},
         hit_rates={
@@ -672,7 +679,9 @@ def _assemble_report(
     )
 
 
-def _settings(plan: _Plan, records: list[dict[str, Any]], workers: int, ranking: Ranking) -> dict[str, Any]:
+def _settings(
+    plan: _Plan, records: list[dict[str, Any]], workers: int, ranking: Ranking, version_draw: int = 0
+) -> dict[str, Any]:
     sources = sorted({q["file"] for q in records if q["kind"] in PARTIAL})
     return {
         "sources": "every shape" if plan.per_class is None else f"{plan.per_class} shape(s) per class, seeded",
@@ -685,6 +694,7 @@ def _settings(plan: _Plan, records: list[dict[str, Any]], workers: int, ranking:
         "n_holes": plan.n_holes,
         "cut_styles": {kind: PARTIAL_KINDS[kind] for kind in plan.partial},
         "seed": plan.seed,
+        "version_draw": version_draw,
         "ranking": asdict(ranking),
         "workers": workers,
         "headline": "leave_one_out",

@@ -66,7 +66,7 @@ def database_task(path: str, sha256: str, params: Params, keys: StageKeys, cache
             file = cache_file(cache, "version-descriptors", entry_key(keys.versions, sha256))
             versions = load(file)
             if versions is None:
-                versions = {"descriptors": version_descriptors(mesh(), params)}
+                versions = {"descriptors": version_descriptors(mesh(), params, keys.version_draw)}
                 save(file, versions)
             training = training_descriptors(training, versions["descriptors"], params)
         learned = _learned(training, params, keys.dictionaries, cache, sha256)

@@ -104,6 +104,18 @@ def test_a_kind_named_twice_is_cut_twice_differently(shape):
     assert twice[1].n_faces != twice[0].n_faces or not np.array_equal(twice[1].vertices, twice[0].vertices)
 
 
+def test_another_draw_cuts_other_versions_as_deterministically(shape):
+    params = replace(FAST, augment="cuts:2")
+    (first,) = partial_versions(shape, params)
+    assert partial_versions(shape, params, draw=0)[0].vertices.tobytes() == first.vertices.tobytes()  # the service's
+    (other,) = partial_versions(shape, params, draw=1)
+    (again,) = partial_versions(shape, params, draw=1)
+    assert other.vertices.tobytes() == again.vertices.tobytes()
+    assert other.n_vertices != first.n_vertices or not np.array_equal(other.vertices, first.vertices)
+    with pytest.raises(ValueError, match="draw"):
+        partial_versions(shape, params, draw=-1)
+
+
 @pytest.mark.parametrize("n_own", [50, 300, 4000])  # what a coarse, a medium and a dense mesh give
 @pytest.mark.parametrize("share", [0.11, 0.4, 0.5])
 def test_the_versions_weigh_their_share_whatever_the_resolution(n_own, share):

@@ -97,6 +97,29 @@ def test_the_evaluations_dictionary_is_describes_dictionary(preset, tmp_path):
     assert ("versions" in described.timings) == (params.augment is not None)
 
 
+def test_a_draw_of_versions_keys_the_versions_and_dictionaries_only():
+    params = PRESETS["robust"]
+    first, other = cache.StageKeys.of(params), cache.StageKeys.of(params, version_draw=1)
+    assert cache.StageKeys.of(params, version_draw=0) == first  # draw 0: the keys from before draws existed
+    assert (other.descriptors, other.baselines, other.cuts) == (first.descriptors, first.baselines, first.cuts)
+    assert other.versions != first.versions and other.dictionaries != first.dictionaries
+    assert cache.StageKeys.of(params, version_draw=2).dictionaries not in (first.dictionaries, other.dictionaries)
+
+
+def test_a_database_shape_learns_from_its_draw_of_versions(tmp_path):
+    params = replace(PRESETS["robust"], max_iter=10)
+    mesh = make_creature("tripod", pose_seed=2, subdivisions=3)
+    path = tmp_path / "tripod.ply"
+    path.write_bytes(trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).export(file_type="ply"))
+    store = str(tmp_path / "cache")
+    first = tasks.database_task(str(path), "sha", params, cache.StageKeys.of(params), store)
+    other = tasks.database_task(str(path), "sha", params, cache.StageKeys.of(params, version_draw=1), store)
+    np.testing.assert_array_equal(first["descriptors"], other["descriptors"])  # the shape's own: shared
+    assert not np.array_equal(first["dictionary"], other["dictionary"])  # learned from another cut of it
+    again = tasks.database_task(str(path), "sha", params, cache.StageKeys.of(params), store)
+    np.testing.assert_array_equal(again["dictionary"], first["dictionary"])  # each draw read back as its own
+
+
 def test_entries_round_trip_and_a_torn_file_reads_as_missing(tmp_path):
     file = cache.cache_file(str(tmp_path), "descriptors", "k")
     cache.save(file, {"descriptors": np.ones((3, 2), dtype=np.float32), "n_vertices": 5})

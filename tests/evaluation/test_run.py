@@ -152,6 +152,23 @@ def test_augmented_dictionaries_and_query_expansion_re_rank_the_same_queries(rep
     np.testing.assert_array_equal(cached["dictionary"], described.dictionary)
 
 
+def test_another_draw_of_versions_re_learns_dictionaries_only(dataset, cache):
+    params = replace(FAST, augment="holes:1")
+    run = dict(kinds=("holes",), strengths=(1,), cache_dir=cache, resamples=100)
+    first = engine.run_evaluation(dataset, params, **run)
+    stages = ("descriptors", "query-descriptors", "version-descriptors", "dictionaries")
+    before = {stage: len(list(cache.rglob(f"{stage}/*.npz"))) for stage in stages}
+    other = engine.run_evaluation(dataset, params, version_draw=1, **run)
+    after = {stage: len(list(cache.rglob(f"{stage}/*.npz"))) for stage in stages}
+    assert (first.settings["version_draw"], other.settings["version_draw"]) == (0, 1)
+    assert after["version-descriptors"] == before["version-descriptors"] + 9  # another cut of each library shape
+    assert after["dictionaries"] == before["dictionaries"] + 9
+    assert after["descriptors"] == before["descriptors"] and after["query-descriptors"] == before["query-descriptors"]
+    assert [q["id"] for q in other.queries] == [q["id"] for q in first.queries]  # the same queries, to pair
+    with pytest.raises(ValueError, match="version_draw"):
+        engine.run_evaluation(dataset, params, version_draw=-1, **run)
+
+
 def test_a_subset_run_pairs_with_the_full_run(report, dataset, cache):
     subset = engine.run_evaluation(
         dataset, FAST, queries_per_class=1, kinds=("holes",), strengths=(2,), cache_dir=cache, resamples=100
