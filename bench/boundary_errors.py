@@ -19,14 +19,13 @@ import hashlib
 from pathlib import Path
 
 import numpy as np
-import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 
 from sparseshape import PRESETS
 from sparseshape.evaluation.cache import StageKeys
 from sparseshape.evaluation.run import cut_seed, read_dataset
 from sparseshape.evaluation.tasks import database_task
-from sparseshape.incomplete import DEFAULT_TARGETS, N_HOLES, PARTIAL_KINDS, incomplete_levels
+from sparseshape.incomplete import DEFAULT_TARGETS, N_HOLES, PARTIAL_KINDS, _edge_graph, incomplete_levels
 from sparseshape.mesh import Mesh, load_mesh
 from sparseshape.pipeline import describe_query
 from sparseshape.similarity import reconstruction_errors
@@ -37,16 +36,12 @@ EDGES = (0.0, 0.02, 0.05, 0.1, 0.2, np.inf)
 
 def boundary_distance(mesh: Mesh, vertices: np.ndarray) -> np.ndarray:
     """Edge-length graph distance of `vertices` from the mesh's boundary, over the square root of its area."""
-    V, F = np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces)
-    edges = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
-    unique, count = np.unique(edges, axis=0, return_counts=True)
-    boundary = np.unique(unique[count == 1])
+    boundary = np.flatnonzero(mesh.boundary_vertices)
     if len(boundary) == 0:
         return np.full(len(vertices), np.inf)
-    lengths = np.linalg.norm(V[unique[:, 0]] - V[unique[:, 1]], axis=1)
-    graph = sp.coo_matrix((lengths, (unique[:, 0], unique[:, 1])), shape=(len(V), len(V))).tocsr()
-    area = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1).sum()
-    return np.asarray(dijkstra(graph, directed=False, indices=boundary, min_only=True))[vertices] / np.sqrt(area)
+    graph = _edge_graph(np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces))
+    distance = np.asarray(dijkstra(graph, directed=False, indices=boundary, min_only=True))
+    return distance[vertices] / np.sqrt(mesh.area)
 
 
 def main() -> None:
