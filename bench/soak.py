@@ -48,6 +48,8 @@ class LoadResult:
     clients: int
     requests: dict[str, int] = field(default_factory=lambda: defaultdict(int))
     errors: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+    # 429s: the client's rate limit (`SPARSESHAPE_CLIENT_RATE_PER_S`) doing its job; the client waits Retry-After
+    throttled: dict[str, int] = field(default_factory=lambda: defaultdict(int))
     error_samples: list[str] = field(default_factory=list)
     latencies: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
     health_ms: list[float] = field(default_factory=list)
@@ -98,6 +100,12 @@ def run_load(
                         response = client.post("/v1/search", files={"file": ("q.off", query)}, data={"top_k": "5"})
                     else:
                         response = client.get("/v1/shapes", params={"limit": 20})
+                    if response.status_code == 429:  # not an error: wait as told, then go on
+                        with lock:
+                            result.throttled[kind] += 1
+                        time.sleep(_retry_after_s(response))
+                        index += 1
+                        continue
                     ok = response.status_code < 400
                     record(kind, started, response, None if ok else f"{response.status_code} {response.text[:200]}")
                 except httpx.HTTPError as exc:
@@ -125,6 +133,15 @@ def run_load(
     for thread in threads:
         thread.join()
     return result
+
+
+def _retry_after_s(response: httpx.Response) -> float:
+    """The wait a 429 asks for (its ``Retry-After``), at least 50 ms and at most 5 s."""
+    try:
+        wait = float(response.headers.get("Retry-After", "1"))
+    except ValueError:
+        wait = 1.0
+    return min(max(wait, 0.05), 5.0)
 
 
 def stored_count(base_url: str, api_key: str | None = None) -> tuple[int, dict[str, int]]:
@@ -157,16 +174,17 @@ def wait_drained(base_url: str, timeout_s: float) -> float | None:
 def report(result: LoadResult, stored: int, statuses: dict[str, int], drained_s: float | None = -1.0) -> str:
     lines = [
         f"{result.clients} clients x {result.duration_s:.0f} s",
-        f"{'kind':<8} {'requests':>9} {'errors':>7} {'p50 ms':>9} {'p99 ms':>9}",
+        f"{'kind':<8} {'requests':>9} {'errors':>7} {'429s':>6} {'p50 ms':>9} {'p99 ms':>9}",
     ]
     for kind in ("upload", "search", "get"):
         values = [v * 1000 for v in result.latencies.get(kind, [])]
         lines.append(
             f"{kind:<8} {result.requests.get(kind, 0):>9} {result.errors.get(kind, 0):>7} "
-            f"{result.percentile(values, 50):>9.1f} {result.percentile(values, 99):>9.1f}"
+            f"{result.throttled.get(kind, 0):>6} {result.percentile(values, 50):>9.1f} "
+            f"{result.percentile(values, 99):>9.1f}"
         )
     lines.append(
-        f"{'healthz':<8} {len(result.health_ms):>9} {result.health_errors:>7} "
+        f"{'healthz':<8} {len(result.health_ms):>9} {result.health_errors:>7} {'':>6} "
         f"{result.percentile(result.health_ms, 50):>9.1f} {result.percentile(result.health_ms, 99):>9.1f}"
     )
     lines.append(f"uploads accepted: {len(result.uploaded_ids)}; shapes stored: {stored} {statuses}")

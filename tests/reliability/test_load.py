@@ -24,7 +24,8 @@ def test_concurrent_uploads_and_searches_without_errors(make_settings):
         p50, p99 = result.percentile(result.health_ms, 50), result.percentile(result.health_ms, 99)
         print(
             f"{CLIENTS} clients x {DURATION_S:.0f} s: {dict(result.requests)} requests, "
-            f"{result.total_errors} errors; /healthz p50 {p50:.1f} ms p99 {p99:.1f} ms "
+            f"{result.total_errors} errors, {dict(result.throttled)} throttled (429, waited out); "
+            f"/healthz p50 {p50:.1f} ms p99 {p99:.1f} ms "
             f"({len(result.health_ms)} probes); accepted {len(result.uploaded_ids)}, stored {stored} {statuses}"
         )
         assert result.total_errors == 0, result.error_samples
