@@ -11,12 +11,13 @@ from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
 
+from sparseshape.bridging import bridge_pieces
 from sparseshape.budget import apply_vertex_budget
 from sparseshape.capping import CAP_RINGS, FAIRINGS, cap_holes
 from sparseshape.descriptors import SIGNATURES, ihks, pair_basis, sihks, unit_rows, wks
 from sparseshape.errors import InvalidMeshError, ShapeError, SpectrumError
 from sparseshape.incomplete import PARTIAL_KINDS, make_incomplete, parse_kinds
-from sparseshape.mesh import Mesh, grow_mask
+from sparseshape.mesh import Mesh, boundary_vertex_mask, grow_mask
 from sparseshape.pieces import Piece, PieceInfo, split_pieces, unused_reason
 from sparseshape.sampling import farthest_point_subset
 from sparseshape.sparse import KSVD_CODINGS, KSVD_REPLACEMENTS, KSVDResult, ksvd
@@ -50,6 +51,7 @@ UNVERSIONED_AT = {
     "cap_rings": "uniform",
     "augment": None,
     "augment_share": None,
+    "bridge_share": None,
 }
 
 
@@ -144,6 +146,13 @@ class Params:
         descriptors are one per vertex and the versions are cut from at most ``VERSION_VERTEX_BUDGET`` vertices
         (0.42 on watertight07's 2,500-vertex meshes, 0.26 on sumner_poses's 6,000, about 0.1 at the service's
         20,000-vertex budget, where the lever was measured to all but vanish: docs/evaluation.md).
+    bridge_share : float in (0, 1], or None
+        A query in several connected pieces (not in the paper): None (the behaviour from before the field) as
+        `min_piece_share` says; a share joins every piece with at least that share of the area and a boundary
+        loop to the largest, by a tube between nearest loops (`sparseshape.bridging`), caps what stays open, and
+        describes the joined mesh with one spectrum, so heat crosses where the holes cut the shape apart; the
+        tubes' vertices, like the caps', give no descriptor, and smaller pieces are left out. Excludes
+        `min_piece_share`.
     """
 
     preset: str = "paper"
@@ -168,6 +177,7 @@ class Params:
     max_descriptors: int | None = None
     augment: str | None = None
     augment_share: float | None = None
+    bridge_share: float | None = None
 
     def __post_init__(self) -> None:
         checks = [
@@ -192,12 +202,21 @@ class Params:
             (self.max_descriptors is None or self.max_descriptors >= self.n_atoms,
              "max_descriptors must be None or at least n_atoms"),
             (self.augment_share is None or 0 < self.augment_share < 1, "augment_share must be None or in (0, 1)"),
+            (self.bridge_share is None or 0 < self.bridge_share <= 1, "bridge_share must be None or in (0, 1]"),
+            (self.bridge_share is None or self.min_piece_share is None,
+             "bridge_share and min_piece_share are two ways to use a query's pieces: set one"),
         ]
         for ok, message in checks:
             if not ok:
                 raise ValueError(f"{message}; got {self}")
         if self.augment is not None:
             parse_kinds(self.augment)  # raises on a malformed spec, with the item in the message
+
+    @property
+    def uses_pieces(self) -> bool:
+        """Whether a query is cleaned with every connected piece kept (``clean_mesh(keep="pieces")``), because
+        `describe_query` would describe or join pieces beyond the largest."""
+        return self.min_piece_share is not None or self.bridge_share is not None
 
     @property
     def descriptor_size(self) -> int:
@@ -472,6 +491,13 @@ def describe_query(
     pieces = split_pieces(mesh)
     if len(pieces) == 1:
         return _describe_connected(mesh, params, max_descriptors)
+    if params.bridge_share is not None:
+        try:
+            return _describe_bridged(
+                mesh, pieces, params, params.bridge_share, max_descriptors, split_s=time.perf_counter() - started
+            )
+        except SpectrumError:
+            pass  # the joined mesh has no spectrum: described as without bridges, largest piece only
     return _describe_pieces(mesh, pieces, params, max_descriptors, split_s=time.perf_counter() - started)
 
 
@@ -569,6 +595,70 @@ def _describe_pieces(
     )
 
 
+def _describe_bridged(
+    mesh: Mesh, pieces: tuple[Piece, ...], params: Params, share: float, max_descriptors: int | None,
+    split_s: float,
+) -> ShapeDescription:
+    """`Params.bridge_share`: every piece of at least that share with a boundary joined to the largest
+    (`sparseshape.bridging`) and described with one spectrum; a smaller piece, or a closed one, which no hole cut
+    off, is left out."""
+    _require_vertices(pieces[0].mesh)
+    started = time.perf_counter()
+    large = [rank == 0 or piece.area_share >= share for rank, piece in enumerate(pieces)]
+    candidates = [piece for piece, keep in zip(pieces, large, strict=True) if keep]
+    bridged = bridge_pieces([(piece.mesh.vertices, piece.mesh.faces) for piece in candidates])
+    outcome = iter(bridged.joined)
+    used_flags = [keep and next(outcome) for keep in large]
+    joined = [piece for piece, used in zip(pieces, used_flags, strict=True) if used]
+    # each piece's rows are excluded near its own boundary, the loops the tubes closed included
+    excluded = np.concatenate([
+        grow_mask(piece.mesh.faces, piece.mesh.boundary_vertices, rings=params.boundary_rings) for piece in joined
+    ])
+    row_piece = np.repeat(np.flatnonzero(used_flags), [piece.mesh.n_vertices for piece in joined])
+    spectral = _joint_spectral_descriptors(
+        bridged.vertices, bridged.faces, bridged.n_original_vertices, excluded, params,
+        timings={"pieces": split_s, "bridging": time.perf_counter() - started},
+    )
+    vertex_index = np.concatenate([piece.vertex_index for piece in joined])
+    rows = spectral.kept_vertices  # in piece order, as the rows of _describe_pieces
+    if max_descriptors is not None and rows.size >= params.n_atoms:
+        sampled = time.perf_counter()
+        subset = farthest_point_subset(mesh.vertices, vertex_index[rows], max(max_descriptors, params.n_atoms))
+        rows = rows[np.isin(vertex_index[rows], subset)]
+        spectral.timings["sampling"] = time.perf_counter() - sampled
+    _require_descriptors(rows.size, mesh.n_vertices, params)
+    counts = np.bincount(row_piece[rows], minlength=len(pieces))
+    infos = tuple(
+        PieceInfo(
+            piece.mesh.n_vertices, piece.mesh.n_faces, piece.area_share, used,
+            None if used else _unbridged_reason(piece, keep, share),
+            descriptors=int(count), eigenvalues=spectral.eigenvalues if used else None,
+        )
+        for piece, used, keep, count in zip(pieces, used_flags, large, counts, strict=True)
+    )
+    return ShapeDescription(
+        descriptors=spectral.descriptors[rows].astype(np.float32),
+        kept_vertices=vertex_index[rows].astype(np.int64),
+        dictionary=None,
+        training_error=None,
+        eigenvalues=spectral.eigenvalues,
+        n_vertices=mesh.n_vertices,
+        n_faces=mesh.n_faces,
+        area=mesh.area,
+        boundary_vertices_excluded=int(excluded.sum()),
+        components_removed=mesh.report.components_removed,
+        params_version=params.version,
+        timings=spectral.timings,
+        pieces=infos,
+    )
+
+
+def _unbridged_reason(piece: Piece, large: bool, share: float) -> str:
+    if not large:
+        return f"area share {piece.area_share:.3g} is below bridge_share {share:g}"
+    return "no boundary loop to join it by, or none left open to join it to"
+
+
 @dataclass(frozen=True, eq=False)
 class _Spectral:
     """One connected mesh's I-HKS descriptors of every vertex (float64), before exclusion and sampling."""
@@ -596,9 +686,18 @@ def _require_descriptors(n_kept: int, n_vertices: int, params: Params) -> None:
 
 
 def _spectral_descriptors(mesh: Mesh, params: Params) -> _Spectral:
-    timings: dict[str, float] = {}
-    vertices, faces = mesh.vertices, mesh.faces
-    if params.cap_holes and mesh.boundary_vertices.any():
+    excluded = grow_mask(mesh.faces, mesh.boundary_vertices, rings=params.boundary_rings)
+    return _joint_spectral_descriptors(mesh.vertices, mesh.faces, mesh.n_vertices, excluded, params)
+
+
+def _joint_spectral_descriptors(
+    vertices: np.ndarray, faces: np.ndarray, n_rows: int, excluded: np.ndarray, params: Params,
+    timings: dict[str, float] | None = None,
+) -> _Spectral:
+    """Descriptors of the first ``n_rows`` vertices of a mesh (the rest are bridges' and never rows), with the
+    mesh's open loops capped first; ``excluded`` marks the rows near the boundary."""
+    timings = dict(timings or {})
+    if params.cap_holes and boundary_vertex_mask(faces, len(vertices)).any():
         started = time.perf_counter()
         capped = cap_holes(vertices, faces, fairing=params.cap_fairing, rings=params.cap_rings)
         vertices, faces = capped.vertices, capped.faces
@@ -612,9 +711,8 @@ def _spectral_descriptors(mesh: Mesh, params: Params) -> _Spectral:
     timings["eigenpairs"] = time.perf_counter() - started
 
     started = time.perf_counter()
-    # rows past n_vertices belong to cap vertices and are never kept
-    all_descriptors = local_descriptors(eigenvalues, eigenvectors[: mesh.n_vertices], params)
-    excluded = grow_mask(mesh.faces, mesh.boundary_vertices, rings=params.boundary_rings)
+    # rows past n_rows belong to cap (or bridge) vertices and are never kept
+    all_descriptors = local_descriptors(eigenvalues, eigenvectors[:n_rows], params)
     kept_vertices = np.flatnonzero(~excluded)
     timings["descriptors"] = time.perf_counter() - started
     return _Spectral(all_descriptors, excluded, kept_vertices, eigenvalues, timings)

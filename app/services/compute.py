@@ -484,9 +484,10 @@ def describe_upload(data: bytes, fmt: str, params: Any, limits: Any = None) -> D
     (``app.services.queries``). Measured on a 15k-vertex query: 1.8 MB pickled instead of 0.72 MB, about 2 ms
     more to pass back, next to about 1.9 s of describing.
 
-    With ``params.min_piece_share`` set, cleaning keeps every connected piece and `describe_query` describes
-    those the rule admits (`sparseshape.pieces`); the mesh that comes back is then every piece. Otherwise the
-    largest component only, as stored shapes are cleaned.
+    With ``params.min_piece_share`` or ``params.bridge_share`` set, cleaning keeps every connected piece and
+    `describe_query` describes those the rule admits (`sparseshape.pieces`) or joins them (`sparseshape.bridging`);
+    the mesh that comes back is then every piece. Otherwise the largest component only, as stored shapes are
+    cleaned.
 
     Above ``limits.vertex_budget`` vertices (after the ``max_vertices`` check) the cleaned mesh is simplified first
     (`sparseshape.budget`, timed as ``simplify``); the descriptors, the bag-of-features and the mesh that comes
@@ -498,7 +499,7 @@ def describe_upload(data: bytes, fmt: str, params: Any, limits: Any = None) -> D
     from sparseshape import describe_query
 
     started = time.perf_counter()
-    keep = "largest" if params is None or params.min_piece_share is None else "pieces"
+    keep = "pieces" if params is not None and params.uses_pieces else "largest"
     mesh = _load_checked(data, fmt, limits, keep)
     budgeted, simplify_s = _within_budget(mesh, limits, keep, params)
     mesh = budgeted.mesh

@@ -38,7 +38,8 @@ def _is_none(value: object) -> bool:
 
 
 class QueryPiece(BaseModel):
-    """One connected piece of an uploaded query described with pieces (``Params.min_piece_share``)."""
+    """One connected piece of an uploaded query described with pieces (``Params.min_piece_share`` or
+    ``Params.bridge_share``)."""
 
     vertices: int
     faces: int

@@ -49,6 +49,7 @@ DESCRIPTOR_FIELDS = (
     "cap_fairing",
     "cap_rings",
     "min_piece_share",
+    "bridge_share",
     "max_descriptors",
 )
 # What only K-SVD (`pipeline.learn_dictionary`), the partial versions it learns from beside a shape's own
@@ -77,6 +78,7 @@ CUT_CODE = _CUT_MODULES
 DESCRIPTOR_CODE = (
     *_SPECTRUM_MODULES,
     "capping.py",
+    "bridging.py",
     "sampling.py",
     "pieces.py",
     "pipeline.py",
