@@ -62,7 +62,7 @@ def bridge_pieces(pieces: Sequence[tuple[np.ndarray, np.ndarray]]) -> BridgedMes
     offsets = np.cumsum([0] + [len(v) for v, _ in pieces])
     vertices = np.concatenate([np.asarray(v, dtype=np.float64) for v, _ in pieces])
     face_blocks = [np.asarray(f, dtype=np.int64) + offset for (_, f), offset in zip(pieces, offsets[:-1], strict=True)]
-    piece_loops = [[_orient(loop, _directed_boundary(f)) for loop in boundary_loops(f)] for f in face_blocks]
+    piece_loops = [_oriented_loops(f) for f in face_blocks]
     open_loops = list(piece_loops[0])
     joined = [True] + [False] * (len(pieces) - 1)
     tube_points: list[np.ndarray] = []
@@ -91,6 +91,15 @@ def bridge_pieces(pieces: Sequence[tuple[np.ndarray, np.ndarray]]) -> BridgedMes
     all_faces = renumber[np.concatenate(piece_faces + face_blocks[len(pieces) :])]
     all_vertices = np.concatenate([vertices[kept], *tube_points])
     return BridgedMesh(vertices=all_vertices, faces=all_faces, n_original_vertices=n_kept, joined=tuple(joined))
+
+
+def _oriented_loops(faces: np.ndarray) -> list[np.ndarray]:
+    """The piece's boundary loops, each ordered along its faces' half-edges."""
+    loops = boundary_loops(faces)
+    if not loops:
+        return []
+    directed = _directed_boundary(faces)
+    return [_orient(loop, directed) for loop in loops]
 
 
 def _arc_params(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:

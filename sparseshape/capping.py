@@ -177,9 +177,14 @@ def cap_holes(
 
 
 def _directed_boundary(faces: np.ndarray) -> set[tuple[int, int]]:
-    half_edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    boundary = {tuple(e) for e in boundary_edges(faces).tolist()}
-    return {(a, b) for a, b in half_edges.tolist() if (min(a, b), max(a, b)) in boundary}
+    half_edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]).astype(np.int64)
+    if len(half_edges) == 0:
+        return set()
+    n = int(half_edges.max()) + 1
+    boundary = boundary_edges(faces)
+    undirected = np.sort(half_edges, axis=1)
+    on_boundary = np.isin(undirected[:, 0] * n + undirected[:, 1], boundary[:, 0] * n + boundary[:, 1])
+    return set(map(tuple, half_edges[on_boundary].tolist()))
 
 
 def _orient(loop: np.ndarray, directed: set[tuple[int, int]]) -> np.ndarray:

@@ -82,7 +82,8 @@ class IncompleteShape:
 
     def query_mesh(self, keep: str = "pieces") -> Mesh:
         """The shape as a cleaned mesh: every piece (``keep="pieces"``, what `describe_query` is given, which then
-        decides by ``Params.min_piece_share`` which pieces it describes), or the largest one (``"largest"``)."""
+        decides by ``Params.min_piece_share`` and ``Params.bridge_share`` which pieces it describes), or the
+        largest one (``"largest"``)."""
         return clean_mesh(self.vertices, self.faces, keep=keep)
 
 

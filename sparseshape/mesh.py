@@ -345,9 +345,14 @@ def vertex_adjacency(faces: np.ndarray, n_vertices: int) -> sp.csr_matrix:
 
 def boundary_edges(faces: np.ndarray) -> np.ndarray:
     """ndarray of shape (n_boundary_edges, 2): edges (sorted vertex pairs) that belong to exactly one face."""
-    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    unique, counts = np.unique(edges, axis=0, return_counts=True)
-    return unique[counts == 1]
+    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1).astype(np.int64)
+    if len(edges) == 0:
+        return edges.reshape(0, 2)
+    # one int64 key per edge: np.unique on keys is several times faster than on rows (axis=0), same order
+    n = int(edges.max()) + 1
+    keys, counts = np.unique(edges[:, 0] * n + edges[:, 1], return_counts=True)
+    single = keys[counts == 1]
+    return np.column_stack([single // n, single % n])
 
 
 def boundary_vertex_mask(faces: np.ndarray, n_vertices: int) -> np.ndarray:

@@ -81,12 +81,18 @@ def split_pieces(mesh: Mesh) -> tuple[Piece, ...]:
     total = float(areas.sum())
     with_faces = np.flatnonzero(np.bincount(face_labels, minlength=n_components) > 0)
     order = with_faces[np.lexsort((first_vertex[with_faces], -areas[with_faces]))]
-    local = np.full(mesh.n_vertices, -1, dtype=np.int64)
+    # vertices and faces grouped by piece once (stable, so each piece keeps the whole mesh's order): one pass,
+    # not one scan of the mesh per piece, which an upload of many specks would make quadratic
+    vertex_order = np.argsort(labels, kind="stable").astype(np.int64)
+    vertex_starts = np.searchsorted(labels[vertex_order], np.arange(n_components + 1))
+    face_order = np.argsort(face_labels, kind="stable")
+    face_starts = np.searchsorted(face_labels[face_order], np.arange(n_components + 1))
+    local = np.empty(mesh.n_vertices, dtype=np.int64)
+    local[vertex_order] = np.arange(mesh.n_vertices, dtype=np.int64) - vertex_starts[labels[vertex_order]]
     pieces = []
     for label in order:
-        vertex_index = np.flatnonzero(labels == label).astype(np.int64)
-        local[vertex_index] = np.arange(vertex_index.size, dtype=np.int64)
-        faces = local[mesh.faces[face_labels == label]]
+        vertex_index = vertex_order[vertex_starts[label] : vertex_starts[label + 1]]
+        faces = local[mesh.faces[face_order[face_starts[label] : face_starts[label + 1]]]]
         # the piece was cleaned as part of the whole mesh: its own cleaning removed nothing
         report = CleaningReport(input_vertices=int(vertex_index.size), input_faces=int(len(faces)))
         piece_mesh = Mesh(vertices=mesh.vertices[vertex_index], faces=faces, report=report)

@@ -204,7 +204,8 @@ class Params:
             (self.augment_share is None or 0 < self.augment_share < 1, "augment_share must be None or in (0, 1)"),
             (self.bridge_share is None or 0 < self.bridge_share <= 1, "bridge_share must be None or in (0, 1]"),
             (self.bridge_share is None or self.min_piece_share is None,
-             "bridge_share and min_piece_share are two ways to use a query's pieces: set one"),
+             "bridge_share and min_piece_share are two ways to use a query's pieces: set one, the other None "
+             "(robust sets bridge_share: add bridge_share=None to describe pieces alone)"),
         ]
         for ok, message in checks:
             if not ok:
@@ -271,13 +272,17 @@ PRESETS: dict[str, Params] = {
     # of K-SVD's training set whatever the mesh's resolution (`augment_share`): as its rows came, its share fell
     # with the vertex count (0.42 on watertight07, 0.26 on sumner_poses, ~0.1 at the 20,000-vertex budget), and
     # at 0.11 the lever was all but gone (pooled partial Top-3 0.11 -> 0.5: +2.2 [+1.3, +3.0]; rows as they came
-    # -> 0.5 on these sets: +0.4 [-0.4, +1.1]). Each change
-    # changed its version (r1-5e5677548244 -> r1-a43341858290 -> r1-806f7e61eba9 -> r1-be9c309a53f9 ->
-    # r1-5955440e9ca7 -> r1-d5501a18385b -> r1-38f6b707f7b1 -> r1-b44b2be7284f -> r1-2164ed4eb90f ->
-    # r1-916967a66df5 -> this one): stored shapes need `sparseshape reindex`.
+    # -> 0.5 on these sets: +0.4 [-0.4, +1.1]). Then a holed query's pieces of at least a tenth of its area
+    # joined to its largest by straight tubes, one spectrum for all (`bridge_share`, `sparseshape.bridging`),
+    # hole queries only, three draws: pooled holes Top-3 +1.9 [+1.0, +2.9], +0.4 [-0.1, +1.0] (p@5 +1.1 [+0.6,
+    # +1.6]), +2.5 [+1.6, +3.4]; watertight07 holes at 30 % +4.0 / +5.0 on draws 0 / 2; no sumner_poses query
+    # lost. Each change changed its version (r1-5e5677548244 -> r1-a43341858290 -> r1-806f7e61eba9 ->
+    # r1-be9c309a53f9 -> r1-5955440e9ca7 -> r1-d5501a18385b -> r1-38f6b707f7b1 -> r1-b44b2be7284f ->
+    # r1-2164ed4eb90f -> r1-916967a66df5 -> r1-302955292124 -> this one): stored shapes need `sparseshape
+    # reindex`, although only queries are described differently (a stored shape is cleaned to its largest piece).
     "robust": Params(
         preset="robust", cap_holes=True, cap_fairing="biharmonic", cap_rings="adaptive", max_iter=50,
-        signature="sihks+ihks/10", time_window=0.4, augment="cuts:2", augment_share=0.5,
+        signature="sihks+ihks/10", time_window=0.4, augment="cuts:2", augment_share=0.5, bridge_share=0.1,
     ),
 }
 

@@ -65,7 +65,7 @@ def evaluate(
         typer.Option(
             "--set",
             help="Override one Params field, FIELD=VALUE (repeatable), e.g. --set ksvd_coding=greedy "
-            "--set min_piece_share=0.02 --set augment=cuts:2 --set cap_holes=false ('none' for None).",
+            "--set bridge_share=none --set augment=cuts:2 --set cap_holes=false ('none' for None).",
         ),
     ] = None,
     rank: Annotated[

@@ -37,6 +37,11 @@ def _is_none(value: object) -> bool:
     return value is None
 
 
+# An upload of thousands of specks is still answered, with a response its caller can read (its pieces under
+# robust's bridge_share can never be used anyway).
+MAX_LISTED_PIECES = 32
+
+
 class QueryPiece(BaseModel):
     """One connected piece of an uploaded query described with pieces (``Params.min_piece_share`` or
     ``Params.bridge_share``)."""
@@ -66,7 +71,12 @@ class QueryInfo(BaseModel):
     area: float | None
     pieces: list[QueryPiece] | None = Field(
         default=None, exclude_if=_is_none,
-        description="the query's connected pieces, largest first (an upload in several pieces only)",
+        description="the query's connected pieces, largest first (an upload in several pieces only): every used "
+        f"piece, and unused ones up to {MAX_LISTED_PIECES} in all",
+    )
+    pieces_not_listed: int | None = Field(
+        default=None, exclude_if=_is_none,
+        description="how many of the smallest unused pieces `pieces` leaves out (absent when it lists them all)",
     )
     timings: dict[str, float] | None = Field(
         default=None, exclude_if=_is_none, description="seconds per describe stage (uploads only)"
@@ -81,6 +91,7 @@ class QueryInfo(BaseModel):
     def of_description(cls, query: ShapeDescription, *, simplified_from_vertices: int | None = None) -> QueryInfo:
         """An uploaded query, as ``describe_query`` described it (``simplified_from_vertices``: the cleaned
         mesh's vertex count when it was simplified to fit the vertex budget first)."""
+        pieces, pieces_not_listed = _several_pieces(query)
         return cls(
             simplified_from_vertices=simplified_from_vertices,
             vertices=int(query.n_vertices),
@@ -89,7 +100,8 @@ class QueryInfo(BaseModel):
             boundary_vertices_excluded=int(query.boundary_vertices_excluded),
             components_removed=int(query.components_removed),
             area=float(query.area),
-            pieces=_several_pieces(query),
+            pieces=pieces,
+            pieces_not_listed=pieces_not_listed,
             timings={k: round(float(v), 4) for k, v in query.timings.items()},
         )
 
@@ -108,17 +120,24 @@ class QueryInfo(BaseModel):
         )
 
 
-def _several_pieces(query: ShapeDescription) -> list[QueryPiece] | None:
-    """The query's pieces, or None for a connected query (whose response stays as it was before pieces)."""
+def _several_pieces(query: ShapeDescription) -> tuple[list[QueryPiece] | None, int | None]:
+    """The pieces to list (every used one, unused ones up to `MAX_LISTED_PIECES` in all, largest first) and how
+    many were left out; ``(None, None)`` for a query in one piece."""
     if len(query.pieces) <= 1:
-        return None
-    return [
-        QueryPiece(
+        return None, None
+    room = max(0, MAX_LISTED_PIECES - sum(piece.used for piece in query.pieces))
+    listed = []
+    for piece in query.pieces:
+        if not piece.used:
+            if room == 0:
+                continue
+            room -= 1
+        listed.append(QueryPiece(
             vertices=piece.vertices, faces=piece.faces, area_share=round(float(piece.area_share), 6),
             used=piece.used, descriptors=piece.descriptors, reason=piece.reason,
-        )
-        for piece in query.pieces
-    ]
+        ))
+    left_out = len(query.pieces) - len(listed)
+    return listed, left_out or None
 
 
 @dataclass(frozen=True)

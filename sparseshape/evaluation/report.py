@@ -202,7 +202,8 @@ def _pieces_table(report: EvaluationReport, h: str) -> list[str]:
         return []
     lines = [
         f"{h}# Holes: pieces per query (all passed to `describe_query`; `min_piece_share` = "
-        f"{report.params.get('min_piece_share')} decides which it describes)",
+        f"{report.params.get('min_piece_share')} and `bridge_share` = {report.params.get('bridge_share')} "
+        "decide which it describes)",
         "",
         "| strength | queries | with > 1 piece | mean pieces | max pieces | mean pieces described "
         "| mean / max area outside the largest |",

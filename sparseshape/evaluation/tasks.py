@@ -3,10 +3,10 @@
 Each task reads what it can from the cache (`sparseshape.evaluation.cache`, one key per stage) and computes and
 stores the rest. A query is cut, then handed to the core with every piece: its vertices and faces through
 ``sparseshape.mesh.clean_mesh(keep="pieces")`` to `sparseshape.pipeline.describe_query`, which decides by
-``Params.min_piece_share`` which pieces are described (the largest only by default), so the evaluation measures
-whatever the core does with a query in pieces. The baselines, which assume one connected surface, get the largest
-piece. A query is scored at once against every stack of dictionaries (`sparseshape.evaluation.scoring`), so only
-distance rows travel back.
+``Params.min_piece_share`` and ``Params.bridge_share`` which pieces are described, alone or joined (the largest
+only when both are None), so the evaluation measures whatever the core does with a query in pieces. The
+baselines, which assume one connected surface, get the largest piece. A query is scored at once against every
+stack of dictionaries (`sparseshape.evaluation.scoring`), so only distance rows travel back.
 """
 
 from __future__ import annotations

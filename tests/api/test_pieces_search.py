@@ -1,9 +1,9 @@
-"""A search whose query fell apart: the query child keeps every piece when the service's params ask for pieces,
-and the response's query info reports them; a connected query (and every search by default) answers as before.
+"""A search whose query fell apart: the query child keeps every piece when the service's params ask for pieces
+(`robust` joins a holed query's pieces, ``bridge_share``; ``min_piece_share`` describes them alone), and the
+response's query info reports them; a connected query, and every search under `paper`, answers as before.
 
-The settings have no knob for pieces yet (whether a preset uses them waits for the evaluation), so the service
-path is checked by calling the query child's function in-process with params that opt in, and once through the
-real HTTP layer with the service's params set to opt in.
+Pieces described alone have no preset, so that path is checked by calling the query child's function in-process
+with params that opt in, and once through the real HTTP layer with the service's params set to opt in.
 """
 
 from __future__ import annotations
@@ -16,12 +16,15 @@ from fastapi.testclient import TestClient
 
 from app.main import create_app
 from app.services.compute import describe_upload, validate_mesh
+from app.services.queries import MAX_LISTED_PIECES
 from app.store.index import ShapeIndex
 from sparseshape import PRESETS, InvalidMeshError
 from tests.api.test_explain_by_handle import UPLOAD_QUERY_KEYS
 from tests.api.test_explain_by_handle import _ready_shape as ready_shape
+from tests.core.test_bridging import banded, capsule
 
 PIECES = replace(PRESETS["paper"], min_piece_share=0.02)
+BRIDGED = PRESETS["robust"]  # bridge_share=0.1
 PIECE_KEYS = ["vertices", "faces", "area_share", "used", "descriptors", "reason"]
 
 
@@ -56,13 +59,50 @@ def test_the_query_child_describes_every_piece_when_the_params_ask():
 
 
 def test_without_pieces_the_query_child_keeps_the_largest_and_answers_as_before():
-    for params in (PRESETS["paper"], PRESETS["robust"]):
-        described = describe_upload(TWO_PIECES, "off", params)
-        info = described.info.model_dump(mode="json")
-        assert list(info) == UPLOAD_QUERY_KEYS
-        assert info["vertices"] == len(described.vertices) == 642 and info["components_removed"] == 1
-    connected = describe_upload(off_bytes((3, 1.0)), "off", PIECES).info.model_dump(mode="json")
-    assert list(connected) == UPLOAD_QUERY_KEYS  # one piece: no pieces in the response
+    described = describe_upload(TWO_PIECES, "off", PRESETS["paper"])
+    info = described.info.model_dump(mode="json")
+    assert list(info) == UPLOAD_QUERY_KEYS
+    assert info["vertices"] == len(described.vertices) == 642 and info["components_removed"] == 1
+    for params in (PIECES, BRIDGED):
+        connected = describe_upload(off_bytes((3, 1.0)), "off", params).info.model_dump(mode="json")
+        assert list(connected) == UPLOAD_QUERY_KEYS  # one piece: no pieces in the response
+
+
+def test_robust_leaves_a_closed_piece_out_with_its_reason():
+    # two whole spheres: no hole cut the second off, so there is no loop to join it by
+    described = describe_upload(TWO_PIECES, "off", PRESETS["robust"])
+    info = described.info.model_dump(mode="json")
+    assert [p["used"] for p in info["pieces"]] == [True, False]
+    assert "no boundary loop" in info["pieces"][1]["reason"] and info["pieces"][1]["descriptors"] == 0
+    assert info["descriptors"] == info["pieces"][0]["descriptors"] == 642  # closed: no boundary to exclude
+
+
+def banded_capsule_bytes() -> bytes:
+    """A capsule with a band cut from its middle, as one OFF file: two pieces, each with one boundary loop."""
+    mesh = banded(capsule())
+    exported = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).export(file_type="off")
+    return exported.encode() if isinstance(exported, str) else exported
+
+
+def test_the_query_child_joins_a_holed_querys_pieces_when_the_params_ask():
+    described = describe_upload(banded_capsule_bytes(), "off", BRIDGED)
+    info = described.info.model_dump(mode="json")
+    assert [(p["used"], p["reason"]) for p in info["pieces"]] == [(True, None), (True, None)]
+    assert all(p["descriptors"] > 0 for p in info["pieces"])
+    assert info["descriptors"] == sum(p["descriptors"] for p in info["pieces"])
+    assert "bridging" in info["timings"]
+    # the mesh kept for explain is the pieces as uploaded, not the tube between them
+    assert info["vertices"] == len(described.vertices) == sum(p["vertices"] for p in info["pieces"])
+    assert described.kept_vertices.max() < len(described.vertices)
+
+
+def test_a_query_of_many_specks_lists_its_largest_pieces_and_counts_the_rest():
+    described = describe_upload(off_bytes((3, 1.0), *[(0, 0.05)] * 100), "off", BRIDGED)
+    info = described.info.model_dump(mode="json")
+    assert len(info["pieces"]) == MAX_LISTED_PIECES and info["pieces_not_listed"] == 101 - MAX_LISTED_PIECES
+    assert [p["used"] for p in info["pieces"]] == [True] + [False] * (MAX_LISTED_PIECES - 1)
+    assert info["pieces"][0]["vertices"] == 642 and info["descriptors"] == 642
+    assert "pieces_not_listed" not in describe_upload(WITH_SPECK, "off", PIECES).info.model_dump(mode="json")
 
 
 def test_validate_mesh_checks_the_minimum_on_the_piece_describe_holds_to_it():
@@ -79,7 +119,7 @@ def test_validate_mesh_checks_the_minimum_on_the_piece_describe_holds_to_it():
 def pieces_client(make_settings):
     with TestClient(create_app(make_settings("sqlite"))) as client:
         services = client.app.state.services
-        services.params = replace(services.params, min_piece_share=0.02)  # what a preset with pieces would give
+        services.params = replace(services.params, min_piece_share=0.02, bridge_share=None)  # pieces alone
         services.index = ShapeIndex(services.engine, services.params.version, min_interval_s=0.0)
         ids = [ready_shape(services, i, "a") for i in (1, 2)]  # of the params version set above
         services.index.refresh(force=True)

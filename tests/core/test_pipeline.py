@@ -229,4 +229,4 @@ def test_preset_versions_are_pinned():
     from sparseshape import PRESETS
 
     assert PRESETS["paper"].version == "r1-a37016c47096"
-    assert PRESETS["robust"].version == "r1-302955292124"
+    assert PRESETS["robust"].version == "r1-14e60978bcb1"
