@@ -82,7 +82,7 @@ def test_a_closed_piece_is_left_out_of_the_bridged_mesh():
 
 def test_describe_query_bridges_every_piece_and_excludes_each_ones_boundary():
     mesh = banded(capsule())
-    largest_only = describe_query(mesh, PRESETS["robust"])
+    largest_only = describe_query(mesh, replace(PRESETS["robust"], bridge_share=None))
     bridged = describe_query(mesh, BRIDGED)
     assert [piece.used for piece in largest_only.pieces] == [True, False]
     assert [piece.used for piece in bridged.pieces] == [True, True]
@@ -100,7 +100,7 @@ def test_describe_query_bridges_every_piece_and_excludes_each_ones_boundary():
 
 def test_a_connected_query_is_described_as_without_bridges():
     mesh = capsule()
-    a, b = describe_query(mesh, PRESETS["robust"]), describe_query(mesh, BRIDGED)
+    a, b = describe_query(mesh, replace(PRESETS["robust"], bridge_share=None)), describe_query(mesh, BRIDGED)
     np.testing.assert_array_equal(a.descriptors, b.descriptors)
     np.testing.assert_array_equal(a.kept_vertices, b.kept_vertices)
 
@@ -111,7 +111,10 @@ def test_bridge_share_excludes_min_piece_share_and_is_versioned_only_when_set():
     for bad in (0.0, -0.1, 1.5, float("nan")):
         with pytest.raises(ValueError, match="bridge_share"):
             Params(bridge_share=bad)
+    assert PRESETS["paper"].bridge_share is None and PRESETS["robust"].bridge_share == 0.1
     for preset in PRESETS.values():
-        assert replace(preset, bridge_share=None).version == preset.version
-        assert replace(preset, bridge_share=0.1).version != preset.version
+        unbridged = replace(preset, bridge_share=None)
+        assert replace(preset, bridge_share=0.1).version != unbridged.version
         assert replace(preset, bridge_share=0.1).version != replace(preset, bridge_share=0.2).version
+    # off is left out of the hash: the paper's version is the one it had before the field existed
+    assert PRESETS["paper"].version == replace(PRESETS["paper"], bridge_share=None).version == "r1-a37016c47096"

@@ -39,7 +39,10 @@ def blocks(description):
     return np.split(description.descriptors, np.cumsum(counts)[:-1])
 
 
-@pytest.mark.parametrize("params", [PIECES, replace(PRESETS["robust"], min_piece_share=0.02)], ids=["plain", "robust"])
+ROBUST_PIECES = replace(PRESETS["robust"], min_piece_share=0.02, bridge_share=None)
+
+
+@pytest.mark.parametrize("params", [PIECES, ROBUST_PIECES], ids=["plain", "robust"])
 def test_two_spheres_give_both_blocks_each_as_described_alone(params):
     small, big = spheres((3, 0.8), (3, 1.0))  # the larger second: piece order is by area, not by position
     mesh = cleaned(small, big)
@@ -165,11 +168,13 @@ def test_min_piece_share_is_checked_and_versioned_only_when_set():
             Params(min_piece_share=bad)
     for preset in PRESETS.values():
         assert preset.min_piece_share is None
-        assert replace(preset, min_piece_share=0.02).version != preset.version
-        assert replace(preset, min_piece_share=0.05).version != replace(preset, min_piece_share=0.02).version
+        alone = replace(preset, bridge_share=None)  # the two ways to use pieces exclude each other
+        assert replace(alone, min_piece_share=0.02).version != alone.version
+        assert replace(alone, min_piece_share=0.05).version != replace(alone, min_piece_share=0.02).version
     # robust's version from before the field existed (robust's own parameters are asserted in test_pipeline)
     old_robust = replace(
         PRESETS["robust"], ksvd_coding="keep-better", ksvd_replacement="unused+duplicates", signature="ihks",
         time_window=0.1, cap_fairing="membrane", cap_rings="uniform", augment=None, augment_share=None,
+        bridge_share=None,
     )
     assert old_robust.version == "r1-5e5677548244"

@@ -92,9 +92,11 @@ def test_the_old_ksvd_variant_keeps_the_version_it_had_before_the_fields_existed
     """Stored dictionaries are keyed by version: robust's parameters with the keep-better coding and
     near-duplicate replacement of issue 8 still hash to the version robust had before issue 13, and the preset's
     change of coding gave it a new one (its stored shapes are re-described by `sparseshape reindex`)."""
-    assert replace(PRESETS["robust"], augment_share=None).version == "r1-916967a66df5"  # before the fixed share
-    assert replace(PRESETS["robust"], augment=None, augment_share=None).version == "r1-2164ed4eb90f"  # no versions
-    uniform_robust = replace(PRESETS["robust"], augment=None, augment_share=None, cap_rings="uniform")
+    unbridged = replace(PRESETS["robust"], bridge_share=None)
+    assert unbridged.version == "r1-302955292124"  # before a query's pieces were joined
+    assert replace(unbridged, augment_share=None).version == "r1-916967a66df5"  # before the fixed share
+    assert replace(unbridged, augment=None, augment_share=None).version == "r1-2164ed4eb90f"  # no versions
+    uniform_robust = replace(unbridged, augment=None, augment_share=None, cap_rings="uniform")
     assert uniform_robust.version == "r1-b44b2be7284f"  # robust before the adaptive cap rings
     membrane_robust = replace(uniform_robust, cap_fairing="membrane")
     assert membrane_robust.version == "r1-38f6b707f7b1"  # robust before the biharmonic caps
@@ -217,7 +219,8 @@ def test_robust_preset_differs_from_paper_only_where_documented():
     assert robust.cap_rings == "adaptive" and paper.cap_rings == "uniform"
     assert robust.augment == "cuts:2" and paper.augment is None
     assert robust.augment_share == 0.5 and paper.augment_share is None
-    assert replace(robust, preset="paper", augment=None, augment_share=None, cap_holes=False,
+    assert robust.bridge_share == 0.1 and paper.bridge_share is None
+    assert replace(robust, preset="paper", augment=None, augment_share=None, bridge_share=None, cap_holes=False,
                    cap_fairing=paper.cap_fairing, cap_rings=paper.cap_rings, max_iter=paper.max_iter,
                    signature=paper.signature, time_window=paper.time_window, ksvd_coding=paper.ksvd_coding,
                    ksvd_replacement=paper.ksvd_replacement) == paper
