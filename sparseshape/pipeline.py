@@ -519,20 +519,9 @@ def _describe_connected(mesh: Mesh, params: Params, max_descriptors: int | None)
         vertices=mesh.n_vertices, faces=mesh.n_faces, area_share=1.0, used=True,
         descriptors=int(kept_vertices.size), eigenvalues=spectral.eigenvalues,
     )
-    return ShapeDescription(
-        descriptors=spectral.descriptors[kept_vertices].astype(np.float32),
-        kept_vertices=kept_vertices.astype(np.int64),
-        dictionary=None,
-        training_error=None,
-        eigenvalues=spectral.eigenvalues,
-        n_vertices=mesh.n_vertices,
-        n_faces=mesh.n_faces,
-        area=mesh.area,
-        boundary_vertices_excluded=int(spectral.excluded.sum()),
-        components_removed=mesh.report.components_removed,
-        params_version=params.version,
-        timings=timings,
-        pieces=(piece,),
+    return _query_description(
+        mesh, params, spectral.descriptors[kept_vertices], kept_vertices, spectral.eigenvalues,
+        int(spectral.excluded.sum()), timings, (piece,),
     )
 
 
@@ -583,20 +572,9 @@ def _describe_pieces(
         timings["sampling"] = time.perf_counter() - started
     _require_descriptors(kept_vertices.size, mesh.n_vertices, params)
     timings["pieces"] = split_s
-    return ShapeDescription(
-        descriptors=descriptors.astype(np.float32),
-        kept_vertices=kept_vertices.astype(np.int64),
-        dictionary=None,
-        training_error=None,
-        eigenvalues=infos[0].eigenvalues if infos[0].eigenvalues is not None else np.zeros(0),
-        n_vertices=mesh.n_vertices,
-        n_faces=mesh.n_faces,
-        area=mesh.area,
-        boundary_vertices_excluded=excluded,
-        components_removed=mesh.report.components_removed,
-        params_version=params.version,
-        timings=timings,
-        pieces=tuple(infos),
+    eigenvalues = infos[0].eigenvalues if infos[0].eigenvalues is not None else np.zeros(0)
+    return _query_description(
+        mesh, params, descriptors, kept_vertices, eigenvalues, excluded, timings, tuple(infos)
     )
 
 
@@ -641,20 +619,31 @@ def _describe_bridged(
         )
         for piece, used, keep, count in zip(pieces, used_flags, large, counts, strict=True)
     )
+    return _query_description(
+        mesh, params, spectral.descriptors[rows], vertex_index[rows], spectral.eigenvalues, int(excluded.sum()),
+        spectral.timings, infos,
+    )
+
+
+def _query_description(
+    mesh: Mesh, params: Params, descriptors: np.ndarray, kept_vertices: np.ndarray, eigenvalues: np.ndarray,
+    boundary_excluded: int, timings: dict[str, float], pieces: tuple[PieceInfo, ...],
+) -> ShapeDescription:
+    """`describe_query`'s result, however the mesh's pieces were described: rows as float32, no dictionary."""
     return ShapeDescription(
-        descriptors=spectral.descriptors[rows].astype(np.float32),
-        kept_vertices=vertex_index[rows].astype(np.int64),
+        descriptors=descriptors.astype(np.float32),
+        kept_vertices=kept_vertices.astype(np.int64),
         dictionary=None,
         training_error=None,
-        eigenvalues=spectral.eigenvalues,
+        eigenvalues=eigenvalues,
         n_vertices=mesh.n_vertices,
         n_faces=mesh.n_faces,
         area=mesh.area,
-        boundary_vertices_excluded=int(excluded.sum()),
+        boundary_vertices_excluded=boundary_excluded,
         components_removed=mesh.report.components_removed,
         params_version=params.version,
-        timings=spectral.timings,
-        pieces=infos,
+        timings=timings,
+        pieces=pieces,
     )
 
 

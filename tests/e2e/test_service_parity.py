@@ -1,0 +1,43 @@
+"""bench.service_parity: a small evaluation, then the same queries through a live service over HTTP.
+
+The evaluation and the service share the core but not the path to it (upload parsing, the service's cleaning and
+vertex budget, its index, its fusion of complete queries): on generated creatures every query's leave-one-out
+first hit and top-5 classes must come out the same both ways.
+"""
+
+from dataclasses import replace
+
+from bench import service_parity
+from sparseshape import PRESETS
+from sparseshape import evaluation as engine
+from tests.core.shapes import make_creature_dataset
+
+FAST_ROBUST = replace(PRESETS["robust"], max_iter=10)
+
+
+def test_the_service_ranks_the_evaluations_queries_as_the_evaluation_does(tmp_path, capsys):
+    folder = tmp_path / "creatures"
+    make_creature_dataset(folder, per_class=2, subdivisions=2)
+    report = engine.run_evaluation(folder, FAST_ROBUST, strengths=(1, 2), cache_dir=None, resamples=50)
+    engine.save_json(report, tmp_path / "evaluation.json")
+
+    status = service_parity.main(
+        [str(folder), "--evaluation", str(tmp_path / "evaluation.json"), "--workers", "1", "--concurrency", "1",
+         "--format", "obj", "--out", str(tmp_path / "parity.json")]
+    )
+
+    printed = capsys.readouterr().out
+    assert status == 0, printed
+    # 6 sources: cuts and holes at two strengths, and each complete shape
+    assert "0 of 30 queries differ" in printed
+    assert "| complete | 0 | 6 |" in printed
+
+
+def test_a_disagreement_is_reported_not_hidden():
+    same = service_parity.Paired("a|cuts|1|0", "a", "cuts", 1, 2, 2, ("x", "y"), ("x", "y"))
+    assert service_parity.agree(same)
+    assert not service_parity.agree(replace(same, service_rank=4))
+    assert not service_parity.agree(replace(same, service_top5=("y", "x")))
+    rows = service_parity.summary([same, replace(same, id="b", service_rank=4)])
+    cuts = next(r for r in rows if r["strength"] == "1")
+    assert (cuts["identical_ranks"], cuts["evaluation_only"], cuts["service_only"]) == (1, 1, 0)
