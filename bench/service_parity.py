@@ -10,8 +10,9 @@ measures whether any of that changes a ranking:
    evaluation's JSON, ``top_k_max`` the library's size) or a running one (``--api``: its library must be the set);
 2. every shape of FOLDER uploaded through the Python client (`sparseshape_client`) with its class as the label;
 3. the JSON's queries re-made from its seeds (`sparseshape.evaluation.run.cut_seed`, the same cut as the run's),
-   each uploaded to ``POST /v1/search`` as a file a modeler's tool would send (``--format``: binary PLY by
-   default, or OBJ / OFF text as trimesh writes them), the complete ones as ``GET /v1/shapes/{id}/similar``;
+   each uploaded to ``POST /v1/search`` as a file a modeler's tool would send (``--format``: the client's binary
+   PLY in float64 by default; trimesh's PLY in float32, OBJ to 8 digits or OFF), the complete ones as
+   ``GET /v1/shapes/{id}/similar``;
 4. each query's leave-one-out first same-class rank (its own source dropped from the service's ranking, as the
    JSON's ``rank.ours``) paired with the JSON's, and for complete queries the first tier too.
 
@@ -51,10 +52,12 @@ import trimesh
 from sparseshape.evaluation.run import cut_seed, read_dataset
 from sparseshape.incomplete import PARTIAL_KINDS, IncompleteShape, incomplete_levels
 from sparseshape.mesh import load_mesh
-from sparseshape_client import Client
+from sparseshape_client import Client, mesh_to_ply
 
 ROOT = Path(__file__).resolve().parents[1]
-FORMATS = ("ply", "obj", "off")
+# ply: the client's own writer (float64); the others as trimesh writes them by default (PLY in float32, OBJ to
+# 8 digits, OFF exact), as a modeler's tool might
+FORMATS = ("ply", "ply-float32", "obj", "off")
 
 
 @dataclass(frozen=True)
@@ -132,8 +135,15 @@ def ingest(client: Client, folder: Path, rows: list[tuple[str, str]], timeout: f
     for file, label in rows:
         shape = client.upload(folder / "meshes" / file, label=label, name=file)
         if shape.duplicate:
-            raise SystemExit(f"{file} has the content of a shape already stored (id {shape.id}): the pairing "
-                             "needs one shape per file; use a library without duplicates")
+            # the evaluation's library holds both copies (each its own candidate); the service keeps one per
+            # content, so the copy goes in as the same geometry in another file format
+            print(f"{file} has the bytes of a stored shape (id {shape.id}): uploaded again as binary PLY",
+                  file=sys.stderr)
+            mesh = trimesh.load(folder / "meshes" / file, process=False, force="mesh")
+            data = mesh_to_ply(mesh.vertices, mesh.faces)
+            shape = client.upload(data, label=label, name=file, filename=f"{file}.ply")
+            if shape.duplicate:
+                raise SystemExit(f"{file}: its PLY copy is a duplicate too (id {shape.id})")
         ids[file] = shape.id
     deadline = time.monotonic() + timeout
     for file, shape_id in ids.items():
@@ -171,10 +181,12 @@ def sources(rows: list[tuple[str, str]], per_class: int | None) -> set[str]:
 
 def query_file(cut: IncompleteShape, file_format: str) -> tuple[bytes, str]:
     """The cut as the file an uploader would send: every piece, not cleaned (the service cleans)."""
-    mesh = trimesh.Trimesh(cut.vertices, cut.faces, process=False)
+    if file_format == "ply":
+        return mesh_to_ply(cut.vertices, cut.faces), "query.ply"
+    suffix = file_format.removesuffix("-float32")
     buffer = io.BytesIO()
-    mesh.export(buffer, file_type=file_format)
-    return buffer.getvalue(), f"query.{file_format}"
+    trimesh.Trimesh(cut.vertices, cut.faces, process=False).export(buffer, file_type=suffix)
+    return buffer.getvalue(), f"query.{suffix}"
 
 
 def first_hit(matches: list[Any], label: str, source_id: int) -> int:

@@ -1,4 +1,5 @@
-"""Incomplete versions of a mesh: parts cut from geodesic tips, or holes punched into the surface (strengths 1-3)."""
+"""Incomplete versions of a mesh: parts cut from geodesic tips, holes punched into the surface, or balls carved out of
+the shape in space (strengths 1-3)."""
 
 from __future__ import annotations
 
@@ -13,9 +14,9 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 from sparseshape.errors import InvalidMeshError
 from sparseshape.mesh import Mesh, boundary_vertex_mask, clean_mesh, triangle_areas
 
-STYLES = ("parts", "holes")
+STYLES = ("parts", "holes", "balls")
 # The kinds of partial query the evaluation cuts (and `Params.augment` names), and the style that makes each.
-PARTIAL_KINDS = {"cuts": "parts", "holes": "holes"}
+PARTIAL_KINDS = {"cuts": "parts", "holes": "holes", "balls": "balls"}
 DEFAULT_TARGETS = (0.10, 0.20, 0.30)
 # Holes punched per query ("holes" style); every strength grows the same holes.
 N_HOLES = 4
@@ -43,7 +44,7 @@ class IncompleteShape:
         The complete mesh's vertices that are left, in the order of `kept_vertices`.
     faces : ndarray of shape (n_kept_faces, 3), int64
         The faces that are left, indexing `vertices`: every remaining piece (one for ``"parts"``, possibly several
-        for ``"holes"``).
+        for ``"holes"`` and ``"balls"``).
     missing_rate : float
         Paper eq. 10: ``(A_complete - A_incomplete) / A_complete``, from surface areas of every remaining piece.
     strength : int
@@ -57,7 +58,7 @@ class IncompleteShape:
     seeds : tuple of int
         The complete-mesh vertices the removed regions grew from (tips in cut order, or hole centres).
     style : str
-        ``"parts"`` or ``"holes"``.
+        ``"parts"``, ``"holes"`` or ``"balls"``.
     n_pieces : int
         Connected pieces left (vertex-connected, as `sparseshape.mesh.clean_mesh` counts them).
     outside_largest : float
@@ -127,6 +128,13 @@ def make_incomplete(
     further. Every remaining piece is kept: a hole that cuts a limb off leaves the limb in the query, as a
     scan with holes would (SHREC'17 "holes").
 
+    ``"balls"``: the same centres, but each hole is a ball in space rather than a disc on the surface: a face goes
+    once its farthest vertex is within one (Euclidean) radius of the nearest centre, the radius grown as for
+    ``"holes"``. A ball cuts through whatever thin part it meets (a finger, an ear, a handle) and bites any
+    surface near it in space (a ball at one knee takes from the other), so its queries have jagged, often
+    pinched boundaries and more pieces: holes as another generator would punch them, on which nothing here was
+    tuned.
+
     Parameters
     ----------
     mesh : Mesh
@@ -135,7 +143,7 @@ def make_incomplete(
         1, 2 or 3 (or up to ``len(targets)``).
     seed : int
         Chooses which extremities (or hole centres) are cut; same seed, same cut.
-    style : {"parts", "holes"}
+    style : {"parts", "holes", "balls"}
     targets : sequence of float
         Cumulative missing rates per level, increasing, each in (0, 0.9). The paper's Dataset 2 averages
         10.56 %, 19.41 % and 27.75 %; the default is 10 / 20 / 30 %.
@@ -161,7 +169,7 @@ def make_incomplete(
     reaches the target after keeping the largest piece is found by bisection (the kept area only shrinks as the
     ball grows); a candidate whose cut overshoots the target by more than ``TOLERANCE`` (a ball that cut off a big
     piece) is skipped for the next candidate, and if none fits the closest is kept with a ``RuntimeWarning``.
-    Holes: the removed area grows face by face, so the prefix closest to the target is exact to one face.
+    Holes and balls: the removed area grows face by face, so the prefix closest to the target is exact to one face.
     """
     targets = _check_arguments(strength, style, targets, n_holes)
     *_, last = incomplete_levels(mesh, strength, seed=seed, style=style, targets=targets, n_holes=n_holes)
@@ -200,10 +208,10 @@ def incomplete_levels(
     face_areas = triangle_areas(vertices, faces)
     total_area = float(face_areas.sum())
     graph = _edge_graph(vertices, faces)
-    if style == "holes":
+    if style in ("holes", "balls"):
         # spaced for the largest target, so that every level of a seed grows the same holes
         centres = _hole_centres(graph, faces, face_areas, n_holes, targets[-1] * total_area, rng)
-        order = _disc_order(graph, faces, centres)
+        order = _disc_order(graph, faces, centres) if style == "holes" else _ball_order(vertices, faces, centres)
         for level in range(levels):
             kept = _holes_prefix(face_areas, total_area, order, targets[level])
             yield _incomplete(vertices, faces, face_areas, kept, level + 1, targets[level], centres, style)
@@ -301,6 +309,15 @@ def _hole_centres(
 def _disc_order(graph: sp.csr_matrix, faces: np.ndarray, centres: tuple[int, ...]) -> np.ndarray:
     """Faces in the order the holes swallow them: by the distance of their farthest vertex to the nearest centre."""
     distance = dijkstra(graph, directed=False, indices=list(centres), min_only=True)
+    return np.argsort(distance[faces].max(axis=1), kind="stable")
+
+
+def _ball_order(vertices: np.ndarray, faces: np.ndarray, centres: tuple[int, ...]) -> np.ndarray:
+    """Faces in the order balls around the centres swallow them: by the straight-line distance of their farthest
+    vertex to the nearest centre."""
+    distance = np.full(len(vertices), np.inf)
+    for centre in centres:
+        distance = np.minimum(distance, np.linalg.norm(vertices - vertices[centre], axis=1))
     return np.argsort(distance[faces].max(axis=1), kind="stable")
 
 

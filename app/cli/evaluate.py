@@ -54,9 +54,9 @@ def evaluate(
     queries_per_class: Annotated[
         int | None, typer.Option(min=1, help="Cut queries from this many (seeded) shapes per class; default: all.")
     ] = None,
-    kinds: Annotated[str, typer.Option(help="Query kinds, comma-separated: cuts, holes, complete.")] = (
-        "cuts,holes,complete"
-    ),
+    kinds: Annotated[
+        str, typer.Option(help="Query kinds, comma-separated: cuts, holes, complete; balls (holes carved in space).")
+    ] = "cuts,holes,complete",
     holes: Annotated[int, typer.Option(min=1, help="Holes punched per `holes` query.")] = 4,
     preset: Annotated[str, typer.Option(help="Parameter preset of the method (sparseshape.PRESETS).")] = "paper",
     max_iter: Annotated[int | None, typer.Option(help="Override the preset's K-SVD iterations.")] = None,

@@ -5,7 +5,7 @@
 
 from sparseshape.evaluation.cache import code_digest
 from sparseshape.evaluation.compare import Comparison, compare_runs, render_comparison
-from sparseshape.evaluation.measures import KINDS, MODES
+from sparseshape.evaluation.measures import DEFAULT_KINDS, KINDS, MODES
 from sparseshape.evaluation.report import (
     METHOD_NAMES,
     METHODS,
@@ -18,6 +18,7 @@ from sparseshape.evaluation.report import (
 from sparseshape.evaluation.run import read_dataset, run_evaluation, software_versions
 
 __all__ = [
+    "DEFAULT_KINDS",
     "KINDS",
     "METHODS",
     "METHOD_NAMES",

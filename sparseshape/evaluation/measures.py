@@ -18,8 +18,11 @@ from sparseshape.evaluation.intervals import RESAMPLES, bootstrap_interval, wils
 
 # Leave-one-out first: the setting headline numbers are quoted in.
 MODES = ("leave_one_out", "with_original")
-PARTIAL = ("cuts", "holes")
+PARTIAL = ("cuts", "holes", "balls")
 KINDS = (*PARTIAL, "complete")
+# What a run makes unless told: "balls" (holes carved in space, `sparseshape.incomplete`) is a check of how the
+# method holds on another generator's holes, asked for by name.
+DEFAULT_KINDS = ("cuts", "holes", "complete")
 TOP_KS = (1, 3, 5)
 COMPLETE_MEASURES = ("nn", "ft", "st", "e", "dcg")
 # Measures of complete shapes given a bootstrap interval.

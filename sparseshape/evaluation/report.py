@@ -19,7 +19,11 @@ METHOD_NAMES = {"ours": "Ours", "hks_bof": "HKS-BoF", "shape_dna": "Shape-DNA"}
 # The JSON layout: 2 has three query kinds, intervals and per-query pairing keys (1: the 15-queries protocol).
 FORMAT = 2
 
-_KIND_NAMES = {"cuts": "cuts (parts removed)", "holes": "holes (every piece kept)"}
+_KIND_NAMES = {
+    "cuts": "cuts (parts removed)",
+    "holes": "holes (every piece kept)",
+    "balls": "balls carved in space (every piece kept)",
+}
 # The misses table lists this many queries; the rest are counted in one last row (they are all in the JSON).
 _MISSES_SHOWN = 40
 
@@ -197,11 +201,17 @@ def _complete_table(report: EvaluationReport, h: str) -> list[str]:
 
 
 def _pieces_table(report: EvaluationReport, h: str) -> list[str]:
-    pieces = report.pieces.get("holes")
-    if not pieces:
-        return []
+    lines: list[str] = []
+    for kind in ("holes", "balls"):
+        if report.pieces.get(kind):
+            lines += _kind_pieces_table(report, h, kind)
+    return lines
+
+
+def _kind_pieces_table(report: EvaluationReport, h: str, kind: str) -> list[str]:
+    pieces = report.pieces[kind]
     lines = [
-        f"{h}# Holes: pieces per query (all passed to `describe_query`; `min_piece_share` = "
+        f"{h}# {kind.capitalize()}: pieces per query (all passed to `describe_query`; `min_piece_share` = "
         f"{report.params.get('min_piece_share')} and `bridge_share` = {report.params.get('bridge_share')} "
         "decide which it describes)",
         "",

@@ -41,7 +41,7 @@ from sparseshape import bof, calibration
 from sparseshape.evaluation import baselines, measures, metrics
 from sparseshape.evaluation.cache import StageKeys, code_digest, dictionary_key
 from sparseshape.evaluation.intervals import RESAMPLES
-from sparseshape.evaluation.measures import KINDS, MODES, PARTIAL, query_id
+from sparseshape.evaluation.measures import DEFAULT_KINDS, KINDS, MODES, PARTIAL, query_id
 from sparseshape.evaluation.report import METHODS, EvaluationReport
 from sparseshape.evaluation.scoring import Scoring, score_task
 from sparseshape.evaluation.tasks import (
@@ -155,7 +155,7 @@ def run_evaluation(
     params: Params | None = None,
     *,
     queries_per_class: int | None = None,
-    kinds: Sequence[str] = KINDS,
+    kinds: Sequence[str] = DEFAULT_KINDS,
     strengths: Sequence[int] = (1, 2, 3),
     targets: Sequence[float] = DEFAULT_TARGETS,
     n_holes: int = N_HOLES,
@@ -183,8 +183,9 @@ def run_evaluation(
         (`sparseshape.evaluation.baselines`).
     queries_per_class : int, optional
         Cut partial queries from this many (seeded) shapes per class only; default: from every shape.
-    kinds : sequence of {"cuts", "holes", "complete"}
-        The query kinds to make.
+    kinds : sequence of {"cuts", "holes", "balls", "complete"}
+        The query kinds to make (default: cuts, holes and complete; ``"balls"``, holes carved in space, only when
+        named).
     strengths, targets
         Partial queries' levels; ``targets[k-1]`` is strength k's missing rate.
     n_holes : int

@@ -1,4 +1,4 @@
-"""The incomplete-shape generator: missing rate on target; parts leave one piece, holes keep every piece."""
+"""The incomplete-shape generator: missing rate on target; parts leave one piece, holes and balls keep every piece."""
 
 import numpy as np
 import pytest
@@ -71,8 +71,24 @@ def test_holes_that_split_the_mesh_keep_every_piece():
     assert 0 < cut.outside_largest < 1
 
 
+@pytest.mark.parametrize("strength, target", [(1, 0.10), (3, 0.30)])
+def test_balls_carve_the_target_area_nearest_the_centres_in_space(creature, strength, target):
+    cut = make_incomplete(creature, strength, seed=3, style="balls", n_holes=4)
+    holes = make_incomplete(creature, strength, seed=3, style="holes", n_holes=4)
+    assert abs(cut.missing_rate - target) <= 0.005
+    assert cut.seeds == holes.seeds  # the same centres...
+    assert not np.array_equal(cut.removed_faces, holes.removed_faces)  # ...other holes
+    assert cut.n_pieces == _components(cut.faces, len(cut.vertices))
+    # every removed face is nearer a centre in space (by its farthest vertex) than every kept one
+    centres = creature.vertices[list(cut.seeds)]
+    near = np.linalg.norm(creature.vertices[:, None, :] - centres[None], axis=2).min(axis=1)
+    reach = near[creature.faces].max(axis=1)
+    kept = np.setdiff1d(np.arange(creature.n_faces), cut.removed_faces)
+    assert reach[cut.removed_faces].max() <= reach[kept].min()
+
+
 def test_levels_are_nested_and_the_series_equals_single_cuts(creature):
-    for style in ("parts", "holes"):
+    for style in ("parts", "holes", "balls"):
         series = make_incomplete_series(creature, seed=5, style=style)
         removed = [set(c.removed_faces.tolist()) for c in series]
         assert removed[0] < removed[1] < removed[2]
@@ -83,7 +99,7 @@ def test_levels_are_nested_and_the_series_equals_single_cuts(creature):
 
 
 def test_kept_vertices_map_back_to_the_complete_mesh(creature):
-    for style in ("parts", "holes"):
+    for style in ("parts", "holes", "balls"):
         cut = make_incomplete(creature, 2, seed=1, style=style)
         np.testing.assert_array_equal(cut.vertices, creature.vertices[cut.kept_vertices])
         kept_faces = np.setdiff1d(np.arange(creature.n_faces), cut.removed_faces)
@@ -91,7 +107,7 @@ def test_kept_vertices_map_back_to_the_complete_mesh(creature):
 
 
 def test_deterministic_from_the_seed(creature):
-    for style in ("parts", "holes"):
+    for style in ("parts", "holes", "balls"):
         a = make_incomplete(creature, 3, seed=11, style=style)
         b = make_incomplete(creature, 3, seed=11, style=style)
         np.testing.assert_array_equal(a.removed_faces, b.removed_faces)
@@ -99,7 +115,7 @@ def test_deterministic_from_the_seed(creature):
 
 
 def test_other_seeds_cut_other_parts(creature):
-    for style in ("parts", "holes"):
+    for style in ("parts", "holes", "balls"):
         assert len({make_incomplete(creature, 1, seed=s, style=style).seeds for s in range(6)}) > 1
 
 

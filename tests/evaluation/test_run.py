@@ -323,3 +323,16 @@ def test_set_parses_a_none_defaulted_field_as_its_declared_type():
     assert _with_overrides(augmented, ["augment=none"]).augment is None
     with pytest.raises(typer.BadParameter, match="KIND:STRENGTH"):
         _with_overrides(params, ["augment=holes:4"])
+
+
+def test_balls_are_a_kind_made_only_when_named(dataset, cache, report):
+    assert "balls" not in report.settings["kinds"]  # the default run: cuts, holes, complete
+    balls = engine.run_evaluation(
+        dataset, FAST, kinds=("balls",), queries_per_class=1, strengths=(2,), cache_dir=cache, resamples=50
+    )
+    assert balls.settings["kinds"] == ["balls"] and balls.settings["cut_styles"] == {"balls": "balls"}
+    assert [q["kind"] for q in balls.queries] == ["balls"] * 3
+    assert all(abs(q["missing_rate"] - 0.2) <= 0.005 for q in balls.queries)
+    rows = balls.hit_rates["ours"]["balls"]["leave_one_out"]
+    assert [r["strengths"] for r in rows] == ["2"] and rows[0]["n_queries"] == 3  # one strength: no "all" row
+    assert "# Balls: pieces per query" in engine.render_markdown(balls)
