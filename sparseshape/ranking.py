@@ -32,6 +32,7 @@ import numpy as np
 CALIBRATIONS = ("none", "znorm", "csls")
 SCOPES = ("complete", "all")
 SAMPLES = ("library", "procedural")
+FUSION_SCALES = ("std", "robust", "rank")
 
 
 @dataclass(frozen=True)
@@ -50,6 +51,10 @@ class Ranking:
     dna_fusion : float in [0, 1 - fusion]
         Weight of Shape-DNA distances (`sparseshape.bof.shape_dna_distances`) in the same fusion, ours weighing
         ``1 - fusion - dna_fusion``.
+    fusion_scale : {"std", "robust", "rank"}
+        How each row is put on a common scale before the fusion (`standardised`): minus its mean over its
+        standard deviation; minus its median over its scaled median absolute deviation; or its rank among the
+        candidates over their number.
     trim : float in (0, 1]
         Share of a query's descriptors averaged for a query with a boundary: those reconstructed best.
     csls_k : int
@@ -83,8 +88,11 @@ class Ranking:
     sample_shapes: int = 0
     expansion: int = 0
     expansion_weight: float = 0.5
+    fusion_scale: str = "std"
 
     def __post_init__(self) -> None:
+        if self.fusion_scale not in FUSION_SCALES:
+            raise ValueError(f"fusion_scale must be one of {FUSION_SCALES}; got {self.fusion_scale!r}")
         if self.calibration not in CALIBRATIONS:
             raise ValueError(f"calibration must be one of {CALIBRATIONS}; got {self.calibration!r}")
         if self.sample not in SAMPLES:
@@ -177,15 +185,28 @@ def calibrate(distances: np.ndarray, shift: np.ndarray, scale: np.ndarray) -> np
     return (np.asarray(distances, dtype=np.float64) - shift) / scale
 
 
-def standardised(distances: np.ndarray, exclude: int | None = None) -> np.ndarray:
-    """A query's distances minus their mean, over their standard deviation, across the candidates (``exclude``,
-    a position, left out of both and kept as it is)."""
+def standardised(distances: np.ndarray, exclude: int | None = None, scale: str = "std") -> np.ndarray:
+    """A query's distances on a scale shared across descriptors, from the candidates' finite values (``exclude``,
+    a position, left out of the statistics and transformed as the others): minus their mean over their standard
+    deviation (``"std"``); minus their median over 1.4826 times their median absolute deviation (``"robust"``,
+    which a few far candidates do not compress); or the number of candidates closer, over their number
+    (``"rank"``, in [0, 1])."""
     values = np.asarray(distances, dtype=np.float64)
     mask = np.isfinite(values)
     if exclude is not None:
         mask[exclude] = False
-    spread = values[mask].std() if mask.sum() > 1 else 0.0
-    return (values - values[mask].mean()) / (spread if spread > 0 else 1.0) if mask.any() else values.copy()
+    if not mask.any():
+        return values.copy()
+    reference = values[mask]
+    if scale == "rank":
+        return np.searchsorted(np.sort(reference), values, side="left") / max(len(reference) - 1, 1)
+    if scale == "robust":
+        centre = np.median(reference)
+        spread = 1.4826 * np.median(np.abs(reference - centre))
+    else:
+        centre = reference.mean()
+        spread = reference.std() if len(reference) > 1 else 0.0
+    return (values - centre) / (spread if spread > 0 else 1.0)
 
 
 def fuse(
@@ -194,15 +215,16 @@ def fuse(
     weight: float,
     exclude: int | None = None,
     also: Sequence[tuple[np.ndarray, float]] = (),
+    scale: str = "std",
 ) -> np.ndarray:
     """``(1 - weight) * standardised(ours) + weight * standardised(other)``: a late fusion of two distances whose
     scales have nothing in common. Each ``(distances, weight)`` of ``also`` joins it the same way, its weight
-    taken from ours."""
-    fused = weight * standardised(other, exclude)
+    taken from ours; ``scale`` is `standardised`'s (`Ranking.fusion_scale`)."""
+    fused = weight * standardised(other, exclude, scale)
     for distances, extra in also:
-        fused += extra * standardised(distances, exclude)
+        fused += extra * standardised(distances, exclude, scale)
         weight += extra
-    return (1 - weight) * standardised(ours, exclude) + fused
+    return (1 - weight) * standardised(ours, exclude, scale) + fused
 
 
 def expanded(

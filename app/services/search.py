@@ -299,5 +299,7 @@ def _ranking_scores(
         else:
             also = [(shape_dna_distances(query_dna, dnas)[0], ranking.dna_fusion)]
     scores = np.full(distances.shape, np.inf)
-    scores[scored] = fuse(distances[scored], l1_distances(query_bof, histograms), ranking.fusion, also=also)
+    scores[scored] = fuse(
+        distances[scored], l1_distances(query_bof, histograms), ranking.fusion, also=also, scale=ranking.fusion_scale
+    )
     return scores, "fused", reason

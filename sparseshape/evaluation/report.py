@@ -134,7 +134,7 @@ def _summary(report: EvaluationReport, h: str) -> list[str]:
         f"`{report.params_version}` (descriptors cached as `{report.cache_keys['descriptors']}`); queries from "
         f"{settings['sources']} ({settings['n_sources']} sources): {counts}; strengths "
         f"{', '.join(map(str, settings['strengths']))} = {targets} % missing, {settings['n_holes']} holes per "
-        f"`holes` query, seed {settings['seed']}; total {report.timings.get('total', 0) / 60:.1f} min with "
+        f"`holes` or `balls` query, seed {settings['seed']}; total {report.timings.get('total', 0) / 60:.1f} min with "
         f"{settings['workers']} worker(s)."
     )
     missing = "; ".join(

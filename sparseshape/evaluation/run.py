@@ -355,7 +355,7 @@ def _partial_queries(
             if run.ranking.fuses(has_boundary=True):  # scope "all": Shape-DNA joins as for complete queries
                 dna_weight = run.ranking.dna_fusion
                 also = [(dna, dna_weight)] if dna_weight > 0 else []
-                ours = fuse(ours, bof, run.ranking.fusion, exclude=i, also=also)
+                ours = fuse(ours, bof, run.ranking.fusion, exclude=i, also=also, scale=run.ranking.fusion_scale)
             if run.ranking.expansion > 0:
                 assert library is not None
                 ours = expanded(ours, library, run.ranking.expansion, run.ranking.expansion_weight, exclude=i)
@@ -442,7 +442,8 @@ def _complete_ranking(
         fused_with = baselines.l1_distances(shipped_bof, shipped_bof)
         weight, dna_weight = run.ranking.fusion, run.ranking.dna_fusion
         ours = np.stack([
-            fuse(row, fused_with[i], weight, i, also=[(dna[i], dna_weight)] if dna_weight > 0 else [])
+            fuse(row, fused_with[i], weight, i, also=[(dna[i], dna_weight)] if dna_weight > 0 else [],
+                 scale=run.ranking.fusion_scale)
             for i, row in enumerate(ours)
         ])
     return ours

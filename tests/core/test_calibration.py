@@ -3,7 +3,16 @@
 import numpy as np
 import pytest
 
-from sparseshape.ranking import Ranking, calibrate, calibration_stats, expanded, fuse, symmetrised, trimmed_mean
+from sparseshape.ranking import (
+    Ranking,
+    calibrate,
+    calibration_stats,
+    expanded,
+    fuse,
+    standardised,
+    symmetrised,
+    trimmed_mean,
+)
 
 
 def test_trimmed_mean_keeps_the_smallest_share():
@@ -83,6 +92,23 @@ def test_a_third_distance_joins_the_fusion_with_its_weight_taken_from_ours():
     assert Ranking(dna_fusion=0.3).fuses(has_boundary=False) and not Ranking(dna_fusion=0.3).fuses(True)
     with pytest.raises(ValueError):
         Ranking(fusion=0.6, dna_fusion=0.5)
+
+
+def test_the_fusion_scales_robust_and_rank():
+    row = np.array([1.0, 2.0, 3.0, 100.0, 0.0])  # position 4 left out; 100 is a far candidate
+    robust = standardised(row, exclude=4, scale="robust")
+    centre, spread = 2.5, 1.4826 * np.median(np.abs(row[:4] - 2.5))
+    np.testing.assert_allclose(robust, (row - centre) / spread)
+    # the far candidate inflates the standard deviation, so "std" squeezes the near ones together
+    assert np.ptp(standardised(row, exclude=4)[:3]) < np.ptp(robust[:3])
+    np.testing.assert_allclose(standardised(row, exclude=4, scale="rank"), [0, 1 / 3, 2 / 3, 1, 0])
+    ours, other = np.array([0.1, 0.2, 0.3, 9.0]), np.array([3.0, 1.0, 2.0, 0.0])
+    # ranks 0, 1/2, 1 and 1, 0, 1/2, a half each: candidate 1 is first
+    fused = fuse(ours, other, 0.5, exclude=3, scale="rank")
+    np.testing.assert_allclose(fused[:3], [0.5, 0.25, 0.75])
+    assert Ranking().fusion_scale == "std"
+    with pytest.raises(ValueError, match="fusion_scale"):
+        Ranking(fusion_scale="minmax")
 
 
 def test_symmetrised_averages_both_directions_and_demotes_a_hub():
