@@ -271,7 +271,12 @@ def expanded(
 # The ranking of each preset of `sparseshape.pipeline.PRESETS` (keyed by `Params.preset`). "robust" fuses complete
 # queries with the HKS bag-of-features and Shape-DNA (`sparseshape.bof`), a third each: issue 13 item 7,
 # docs/method.md "Complete queries: fused with global descriptors".
-PRESET_RANKINGS: dict[str, Ranking] = {"paper": Ranking(), "robust": Ranking(fusion=1 / 3, dna_fusion=1 / 3)}
+# robust's rows are put on a common scale by median and MAD (docs/method.md §7, docs/evaluation.md "How the fused
+# rows are scaled"): complete FT +0.004 to +0.005 pooled on three draws of the library's versions
+PRESET_RANKINGS: dict[str, Ranking] = {
+    "paper": Ranking(),
+    "robust": Ranking(fusion=1 / 3, dna_fusion=1 / 3, fusion_scale="robust"),
+}
 
 
 def without_shape_dna(ranking: Ranking) -> Ranking:

@@ -64,7 +64,7 @@ def test_complete_queries_are_fused_and_partial_ones_raw(make_settings, live_ser
     own = global_descriptors(load_mesh(query, "off"))
     bof = l1_distances(own.histogram, np.stack([stored[i] for i in order]))
     dna = shape_dna_distances(own.shape_dna, np.stack([dnas[i] for i in order]))[0]
-    fused = fuse(distances, bof, ranking.fusion, also=[(dna, ranking.dna_fusion)])
+    fused = fuse(distances, bof, ranking.fusion, also=[(dna, ranking.dna_fusion)], scale=ranking.fusion_scale)
     expected = np.array(order)[np.lexsort((order, fused))]
     assert order == expected.tolist()
     assert body["matches"][0]["label"] == "torus"
@@ -92,7 +92,8 @@ def test_complete_queries_are_fused_and_partial_ones_raw(make_settings, live_ser
     order = [m["shape_id"] for m in body["matches"]]
     distances = np.array([m["distance"] for m in body["matches"]])
     bof = l1_distances(own.histogram, np.stack([stored[i] for i in order]))
-    fused = fuse(distances, bof, 0.5)  # the histogram's share of the global weight: a half, robust's fusion before
+    # the histogram's share of the global weight: a half, robust's fusion before Shape-DNA
+    fused = fuse(distances, bof, 0.5, scale=ranking.fusion_scale)
     assert order == np.array(order)[np.lexsort((order, fused))].tolist()
 
     # a shape stored before the histogram too: the complete query falls back to eq. 9, and says why
