@@ -41,7 +41,7 @@ import time
 from collections import defaultdict
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -129,10 +129,13 @@ def temporary_service(preset: str, max_iter: int, top_k_max: int, workers: int) 
                 process.wait(timeout=30)
 
 
-def ingest(client: Client, folder: Path, rows: list[tuple[str, str]], timeout: float) -> dict[str, int]:
-    """Upload every mesh of the set with its class; wait until each is ready. Returns file -> shape id."""
+def ingest(client: Client, folder: Path, rows: list[tuple[str, str]], version: str, timeout: float) -> dict[str, int]:
+    """Upload every mesh of the set with its class; wait until each is ready. Returns file -> shape id.
+
+    The first shape is waited for before the others are sent: a service under other parameters than the JSON's
+    (`version`) is refused before it describes the whole set."""
     ids = {}
-    for file, label in rows:
+    for index, (file, label) in enumerate(rows):
         shape = client.upload(folder / "meshes" / file, label=label, name=file)
         if shape.duplicate:
             # the evaluation's library holds both copies (each its own candidate); the service keeps one per
@@ -145,6 +148,11 @@ def ingest(client: Client, folder: Path, rows: list[tuple[str, str]], timeout: f
             if shape.duplicate:
                 raise SystemExit(f"{file}: its PLY copy is a duplicate too (id {shape.id})")
         ids[file] = shape.id
+        if index == 0:
+            first = client.wait(shape.id, timeout=timeout)
+            if first.params_version != version:
+                raise SystemExit(f"the service describes under {first.params_version}, the JSON was made under "
+                                 f"{version}: start it with the JSON's preset")
     deadline = time.monotonic() + timeout
     for file, shape_id in ids.items():
         shape = client.wait(shape_id, timeout=max(1.0, deadline - time.monotonic()))
@@ -337,31 +345,24 @@ def main(argv: list[str] | None = None) -> int:
 
     started = time.monotonic()
     params = report["params"]
-    service = (temporary_service(params["preset"], int(params["max_iter"]), top_k, args.workers)
-               if args.api is None else None)
-    url = service.__enter__() if service is not None else args.api
-    try:
-        with Client(url, timeout=600) as client:
-            ids = ingest(client, args.folder, rows, timeout=60.0 * len(rows))
-            probe = load_mesh(args.folder / "meshes" / files[0])
-            wait_for_index(client, len(rows), (probe.vertices, probe.faces))
-            version = client.search((probe.vertices, probe.faces), top_k=1).params_version
-            if version != report["params_version"]:
-                raise SystemExit(f"the service runs {version}, the JSON was made under {report['params_version']}")
-            print(f"{len(rows)} shapes ingested and indexed under {version} ({time.monotonic() - started:.0f} s)",
-                  file=sys.stderr)
+    with ExitStack() as stack:
+        url = args.api or stack.enter_context(
+            temporary_service(params["preset"], int(params["max_iter"]), top_k, args.workers)
+        )
+        client = stack.enter_context(Client(url, timeout=600))
+        ids = ingest(client, args.folder, rows, report["params_version"], timeout=60.0 * len(rows))
+        probe = load_mesh(args.folder / "meshes" / files[0])
+        wait_for_index(client, len(rows), (probe.vertices, probe.faces))
+        print(f"{len(rows)} shapes ingested and indexed ({time.monotonic() - started:.0f} s)", file=sys.stderr)
 
-            def run(item: tuple[tuple[str, str], list[dict[str, Any]]]) -> list[Paired]:
-                (file, kind), group = item
-                if kind == "complete":
-                    return [complete_query(client, group[0], ids, labels, sizes, top_k)]
-                return list(partial_queries(client, args.folder, report, group, ids, labels, args.format, top_k))
+        def run(item: tuple[tuple[str, str], list[dict[str, Any]]]) -> list[Paired]:
+            (file, kind), group = item
+            if kind == "complete":
+                return [complete_query(client, group[0], ids, labels, sizes, top_k)]
+            return list(partial_queries(client, args.folder, report, group, ids, labels, args.format, top_k))
 
-            with ThreadPoolExecutor(max_workers=args.concurrency) as pool:
-                pairs = [pair for group in pool.map(run, sorted(records.items())) for pair in group]
-    finally:
-        if service is not None:
-            service.__exit__(None, None, None)
+        with ThreadPoolExecutor(max_workers=args.concurrency) as pool:
+            pairs = [pair for group in pool.map(run, sorted(records.items())) for pair in group]
     rows_out = summary(pairs)
     print_report(rows_out, pairs, time.monotonic() - started)
     if args.out is not None:

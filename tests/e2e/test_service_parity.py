@@ -5,7 +5,10 @@ vertex budget, its index, its fusion of complete queries): on generated creature
 first hit and top-5 classes must come out the same both ways.
 """
 
+import json
 from dataclasses import replace
+
+import pytest
 
 from bench import service_parity
 from sparseshape import PRESETS
@@ -15,14 +18,20 @@ from tests.core.shapes import make_creature_dataset
 FAST_ROBUST = replace(PRESETS["robust"], max_iter=10)
 
 
-def test_the_service_ranks_the_evaluations_queries_as_the_evaluation_does(tmp_path, capsys):
-    folder = tmp_path / "creatures"
-    make_creature_dataset(folder, per_class=2, subdivisions=2)
-    report = engine.run_evaluation(folder, FAST_ROBUST, strengths=(1, 2), cache_dir=None, resamples=50)
-    engine.save_json(report, tmp_path / "evaluation.json")
+@pytest.fixture(scope="module")
+def evaluated(tmp_path_factory):
+    """A creature set and the JSON of its evaluation (every kind, strengths 1 and 2)."""
+    root = tmp_path_factory.mktemp("parity")
+    make_creature_dataset(root / "creatures", per_class=2, subdivisions=2)
+    report = engine.run_evaluation(root / "creatures", FAST_ROBUST, strengths=(1, 2), cache_dir=None, resamples=50)
+    engine.save_json(report, root / "evaluation.json")
+    return root / "creatures", root / "evaluation.json"
 
+
+def test_the_service_ranks_the_evaluations_queries_as_the_evaluation_does(evaluated, tmp_path, capsys):
+    folder, evaluation = evaluated
     status = service_parity.main(
-        [str(folder), "--evaluation", str(tmp_path / "evaluation.json"), "--workers", "1", "--concurrency", "1",
+        [str(folder), "--evaluation", str(evaluation), "--workers", "1", "--concurrency", "1",
          "--format", "obj", "--out", str(tmp_path / "parity.json")]
     )
 
@@ -41,3 +50,12 @@ def test_a_disagreement_is_reported_not_hidden():
     rows = service_parity.summary([same, replace(same, id="b", service_rank=4)])
     cuts = next(r for r in rows if r["strength"] == "1")
     assert (cuts["identical_ranks"], cuts["evaluation_only"], cuts["service_only"]) == (1, 1, 0)
+
+
+def test_a_service_under_other_parameters_is_refused_before_the_set_is_ingested(evaluated, tmp_path):
+    folder, evaluation = evaluated
+    other = json.loads(evaluation.read_text())
+    other["params"]["max_iter"] = 11  # the service starts with these; the JSON's version stays the run's
+    (tmp_path / "other.json").write_text(json.dumps(other))
+    with pytest.raises(SystemExit, match="describes under"):
+        service_parity.main([str(folder), "--evaluation", str(tmp_path / "other.json"), "--workers", "1"])
