@@ -53,8 +53,8 @@ class Ranking:
         ``1 - fusion - dna_fusion``.
     fusion_scale : {"std", "robust", "rank"}
         How each row is put on a common scale before the fusion (`standardised`): minus its mean over its
-        standard deviation; minus its median over its scaled median absolute deviation; or its rank among the
-        candidates over their number.
+        standard deviation; minus its median over its scaled median absolute deviation; or how many candidates
+        are closer, over their number less one (in [0, 1]).
     trim : float in (0, 1]
         Share of a query's descriptors averaged for a query with a boundary: those reconstructed best.
     csls_k : int
@@ -190,7 +190,7 @@ def standardised(distances: np.ndarray, exclude: int | None = None, scale: str =
     a position, left out of the statistics and transformed as the others): minus their mean over their standard
     deviation (``"std"``); minus their median over 1.4826 times their median absolute deviation (``"robust"``,
     which a few far candidates do not compress); or the number of candidates closer, over their number
-    (``"rank"``, in [0, 1])."""
+    less one (``"rank"``, in [0, 1])."""
     values = np.asarray(distances, dtype=np.float64)
     mask = np.isfinite(values)
     if exclude is not None:
