@@ -15,9 +15,9 @@ first run builds them, about an hour of CPU on 2 cores for 1M). For each library
   ``top10_recall`` is the share of the exhaustive top-10 in the cascade's top-10, ``top3_identical`` the share
   of queries whose top-3 (ids in order) is the exhaustive one. ``needed_candidates`` is, per query, the coarse
   rank that C must reach for the whole exhaustive top-10 to be candidates (the margin of the rule for C);
-* **memory**: ``index_bytes``, the in-memory index (`app.store.index.IndexSnapshot`: dictionaries, ids, names,
-  labels, thumbnail flags, bag-of-features histograms, Shape-DNA; a distinct name per row, the labels shared as
-  `ShapeIndex` keeps them), by column in ``index_bytes_by_column``.
+* **memory**: ``index_bytes``, the in-memory index (`app.store.index.IndexSnapshot`: dictionaries, ids, labels,
+  thumbnail flags, bag-of-features histograms, Shape-DNA, descriptor covariances; the labels shared as
+  `ShapeIndex` keeps them; no names since stop 32), by column in ``index_bytes_by_column``.
 
 ``--synthetic`` replaces the library by random unit-atom dictionaries (`bench.scale_ray.synthetic_library`) and
 reports timing and memory only: the kernels do the same work whatever the atoms' values, but random atoms are far
@@ -102,27 +102,27 @@ def exhaustive_top(dictionaries: np.ndarray, query: Query, k: int) -> tuple[np.n
 
 def index_bytes(dictionaries: np.ndarray, row_labels: list[str]) -> dict:
     """Bytes of the `IndexSnapshot` the API would hold for this library, by column: the arrays' buffers plus,
-    for the object columns, each distinct str once (a name per row; the labels shared, as `ShapeIndex` keeps
-    them), counted by ``sys.getsizeof`` rounded up to pymalloc's 8-byte blocks."""
+    for the object column, each distinct str once (the labels shared, as `ShapeIndex` keeps them; the index
+    holds no names), counted by ``sys.getsizeof`` rounded up to pymalloc's 8-byte blocks."""
     from app.store.index import IndexSnapshot, _objects, _shared
     from sparseshape.bof import N_SHAPE_DNA, N_WORDS
+    from sparseshape.covariance import covariance_length
 
     S = dictionaries.shape[0]
     ids = np.arange(1, S + 1, dtype=np.int64)
     labels = _objects(_shared([(label + " ")[:-1] for label in row_labels]))  # a new str per row read
-    names = _objects([f"shape-{i:07d}.off" for i in ids.tolist()])
     bof = np.full((S, N_WORDS), np.nan, dtype=np.float32)
     dna = np.full((S, N_SHAPE_DNA), np.nan, dtype=np.float32)
-    snapshot = IndexSnapshot(ids, dictionaries, labels, names, np.zeros(S, dtype=bool), bof, dna)
+    covariance = np.full((S, covariance_length(dictionaries.shape[1])), np.nan, dtype=np.float16)
+    snapshot = IndexSnapshot(ids, dictionaries, labels, np.zeros(S, dtype=bool), bof, dna, covariance)
 
     def strings(column: np.ndarray) -> int:
         distinct = {id(v): v for v in column.tolist() if v is not None}
         return column.nbytes + sum(-(-sys.getsizeof(v) // 8) * 8 for v in distinct.values())
 
     parts = {name: int(getattr(snapshot, name).nbytes)
-             for name in ("ids", "dictionaries", "thumbnails", "bof", "shape_dna")}
+             for name in ("ids", "dictionaries", "thumbnails", "bof", "shape_dna", "covariance")}
     parts["labels"] = strings(snapshot.labels)
-    parts["names"] = strings(snapshot.names)
     return {"index_bytes": sum(parts.values()), "index_bytes_by_column": parts}
 
 

@@ -49,8 +49,11 @@ class Ranking:
         Weight of a global descriptor's distances (HKS bag-of-features) in a fusion with ours, each row
         standardised over the candidates first (`fuse`); 0: ours alone.
     dna_fusion : float in [0, 1 - fusion]
-        Weight of Shape-DNA distances (`sparseshape.bof.shape_dna_distances`) in the same fusion, ours weighing
-        ``1 - fusion - dna_fusion``.
+        Weight of Shape-DNA distances (`sparseshape.bof.shape_dna_distances`) in the same fusion.
+    covariance_fusion : float in [0, 1 - fusion - dna_fusion]
+        Weight of the log-Euclidean distance between the covariances of the two shapes' own descriptors
+        (`sparseshape.covariance`) in the same fusion, ours weighing ``1 - fusion - dna_fusion -
+        covariance_fusion``.
     fusion_scale : {"std", "robust", "rank"}
         How each row is put on a common scale before the fusion (`standardised`): minus its mean over its
         standard deviation; minus its median over its scaled median absolute deviation; or how many candidates
@@ -89,6 +92,7 @@ class Ranking:
     expansion: int = 0
     expansion_weight: float = 0.5
     fusion_scale: str = "std"
+    covariance_fusion: float = 0.0
 
     def __post_init__(self) -> None:
         if self.fusion_scale not in FUSION_SCALES:
@@ -105,6 +109,10 @@ class Ranking:
             raise ValueError(f"fusion must be in [0, 1]; got {self.fusion}")
         if not 0 <= self.dna_fusion <= 1 - self.fusion:
             raise ValueError(f"dna_fusion must be in [0, 1 - fusion]; got {self.dna_fusion}")
+        if not 0 <= self.covariance_fusion <= 1 - self.fusion - self.dna_fusion + 1e-12:
+            raise ValueError(
+                f"covariance_fusion must be in [0, 1 - fusion - dna_fusion]; got {self.covariance_fusion}"
+            )
         if self.sample_shapes < 0:
             raise ValueError(f"sample_shapes must be >= 0 (0: every library shape); got {self.sample_shapes}")
         if self.csls_k < 1:
@@ -120,7 +128,8 @@ class Ranking:
 
     def fuses(self, has_boundary: bool) -> bool:
         """Whether a query with (or without) a boundary is ranked by a fusion with the global descriptor."""
-        return (self.fusion > 0 or self.dna_fusion > 0) and (self.scope == "all" or not has_boundary)
+        fused = self.fusion > 0 or self.dna_fusion > 0 or self.covariance_fusion > 0
+        return fused and (self.scope == "all" or not has_boundary)
 
     def trims(self, has_boundary: bool) -> bool:
         return has_boundary and self.trim < 1
@@ -269,20 +278,28 @@ def expanded(
 
 
 # The ranking of each preset of `sparseshape.pipeline.PRESETS` (keyed by `Params.preset`). "robust" fuses complete
-# queries with the HKS bag-of-features and Shape-DNA (`sparseshape.bof`), a third each: issue 13 item 7,
-# docs/method.md "Complete queries: fused with global descriptors".
+# queries with the HKS bag-of-features, Shape-DNA (`sparseshape.bof`) and the covariance of the shape's own
+# descriptors (`sparseshape.covariance`), a quarter each: issue 13 item 7, docs/method.md "Complete queries: fused
+# with global descriptors" (the covariance since stop 32: pooled complete FT +0.017 [+0.011, +0.024]).
 # robust's rows are put on a common scale by median and MAD (docs/method.md §7, docs/evaluation.md "How the fused
 # rows are scaled"): complete FT +0.004 to +0.005 pooled on three draws of the library's versions
 PRESET_RANKINGS: dict[str, Ranking] = {
     "paper": Ranking(),
-    "robust": Ranking(fusion=1 / 3, dna_fusion=1 / 3, fusion_scale="robust"),
+    "robust": Ranking(fusion=1 / 4, dna_fusion=1 / 4, covariance_fusion=1 / 4, fusion_scale="robust"),
 }
 
 
-def without_shape_dna(ranking: Ranking) -> Ranking:
-    """``ranking`` for candidates stored before Shape-DNA was: the bag-of-features keeps its share of the global
-    weight (a third each of 2/3 -> a half), which is the fusion the `robust` preset ranked by before."""
-    if ranking.dna_fusion == 0:
+def without(ranking: Ranking, shape_dna: bool = False, covariance: bool = False) -> Ranking:
+    """``ranking`` for candidates stored before Shape-DNA or the covariance was (``True``: leave it out): what is
+    left keeps its proportions (from a quarter each, without the covariance a third each, which is the fusion the
+    `robust` preset ranked by before it; without both, eq. 9 and the bag-of-features a half each)."""
+    dropped = (ranking.dna_fusion if shape_dna else 0.0) + (ranking.covariance_fusion if covariance else 0.0)
+    if dropped == 0:
         return ranking
-    rest = 1 - ranking.dna_fusion
-    return replace(ranking, fusion=ranking.fusion / rest, dna_fusion=0.0)
+    rest = 1 - dropped
+    return replace(
+        ranking,
+        fusion=ranking.fusion / rest,
+        dna_fusion=0.0 if shape_dna else ranking.dna_fusion / rest,
+        covariance_fusion=0.0 if covariance else ranking.covariance_fusion / rest,
+    )

@@ -26,6 +26,7 @@ def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
     """Describe the job's shape; store the results in one transaction (idempotent: a re-run replaces them)."""
     from sparseshape import describe, load_mesh
     from sparseshape.budget import apply_vertex_budget
+    from sparseshape.covariance import log_covariance_or_none
 
     with Session(ctx.engine) as session:
         shape = session.get(Shape, job.shape_id) if job.shape_id is not None else None
@@ -70,6 +71,7 @@ def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
             shape_id, results.params_version, dictionary, results.training_error,
             bof=None if global_features is None else global_features.histogram,
             shape_dna=None if global_features is None else global_features.shape_dna,
+            covariance=None if global_features is None else log_covariance_or_none(description.descriptors),
         )
 
     try:

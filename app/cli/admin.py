@@ -163,9 +163,10 @@ def reindex(
     timeout_s: Annotated[float, typer.Option(help="give up waiting after this long")] = 24 * 3600.0,
 ) -> None:
     """Queue describe jobs for shapes whose params_version differs from the target, and wait for them. Under a
-    preset that fuses complete queries, also for shapes at the target stored without a bag-of-features or a
-    Shape-DNA (described before they existed, or open shapes described by an earlier version, which stored none
-    for them): until then a complete query is ranked by eq. 9 alone, or fused with the bag-of-features alone.
+    preset that fuses complete queries, also for shapes at the target stored without a bag-of-features, a
+    Shape-DNA or a descriptor covariance (described before they existed, or open shapes described by an earlier
+    version, which stored none for them): until then a complete query is ranked by eq. 9 alone, or fused without
+    the missing one.
 
     Resumable: a rerun skips shapes already at the target and waits on jobs already queued. The workers
     describe with their own SPARSESHAPE_PRESET, which must be the target; the API serves only dictionaries of
@@ -198,6 +199,8 @@ def reindex(
         missing: ColumnElement[bool] = Dictionary.bof.is_(None)
         if ranking.dna_fusion > 0:
             missing = or_(missing, Dictionary.shape_dna.is_(None))
+        if ranking.covariance_fusion > 0:
+            missing = or_(missing, Dictionary.covariance.is_(None))
         no_global = select(Dictionary.shape_id).where(Dictionary.params_version == target, missing)
         stale = or_(stale, Shape.id.in_(no_global))  # open ones too: any stored shape is a candidate
     with transaction(writer) as session:

@@ -497,6 +497,7 @@ def describe_upload(data: bytes, fmt: str, params: Any, limits: Any = None) -> D
 
     from app.services.queries import DescribedQuery, QueryInfo
     from sparseshape import describe_query
+    from sparseshape.covariance import log_covariance_or_none as _covariance_or_none
 
     started = time.perf_counter()
     keep = "pieces" if params is not None and params.uses_pieces else "largest"
@@ -516,6 +517,7 @@ def describe_upload(data: bytes, fmt: str, params: Any, limits: Any = None) -> D
         describe_s=time.perf_counter() - started,
         bof=None if global_features is None else global_features.histogram,
         shape_dna=None if global_features is None else global_features.shape_dna,
+        covariance=None if global_features is None else _covariance_or_none(query.descriptors),
     )
 
 

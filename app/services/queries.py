@@ -151,6 +151,8 @@ class DescribedQuery:
     bof : ndarray of shape (64,), float32, or None -- the HKS bag-of-features of a query without boundary, when the
     preset's ranking fuses (`sparseshape.bof`); None otherwise
     shape_dna : ndarray of shape (30,), float32, or None -- its Shape-DNA, when ``bof`` is given
+    covariance : ndarray, float32, or None -- the log-covariance of its descriptors (`sparseshape.covariance`), when
+    ``bof`` is given
     """
 
     descriptors: np.ndarray
@@ -161,6 +163,7 @@ class DescribedQuery:
     describe_s: float = 0.0
     bof: np.ndarray | None = None
     shape_dna: np.ndarray | None = None
+    covariance: np.ndarray | None = None
 
     @property
     def nbytes(self) -> int:

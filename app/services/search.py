@@ -11,6 +11,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.errors import Conflict, NotFound, ServiceUnavailable
@@ -19,11 +20,12 @@ from app.services import compute
 from app.services.container import Services
 from app.services.queries import DescribedQuery, QueryInfo
 from app.store.index import IndexSnapshot
-from app.store.models import ShapeStatus
+from app.store.models import Shape, ShapeStatus
 from app.store.repositories import ShapeRepository
 from sparseshape import similarity
 from sparseshape.bof import l1_distances, shape_dna_distances
-from sparseshape.ranking import PRESET_RANKINGS, fuse, without_shape_dna
+from sparseshape.covariance import covariance_distances
+from sparseshape.ranking import PRESET_RANKINGS, fuse, without
 
 EXPIRED = "the query expired; search again"
 EXPLAIN_TOP = "top"  # search_upload's explain: the best match
@@ -104,7 +106,7 @@ def search_upload(
         explained = _explain(services, described, explain, explain_dictionary)
     result = _rank(
         services, candidates, distances, described.describe_s, score_s, top_k, described.info, started,
-        query_bof=described.bof, query_dna=described.shape_dna,
+        query_bof=described.bof, query_dna=described.shape_dna, query_covariance=described.covariance,
     )
     if explain == EXPLAIN_TOP and result.matches:  # the best match is known only now
         best = result.matches[0].shape_id
@@ -147,9 +149,10 @@ def search_similar(
     own = snapshot.position(shape_id)  # its stored histogram, also when another label leaves it out
     query_bof = snapshot.bof[own] if complete and own is not None else None
     query_dna = snapshot.shape_dna[own] if complete and own is not None else None
+    query_covariance = snapshot.covariance[own] if complete and own is not None else None
     return _rank(
         services, candidates, distances, 0.0, score_s, top_k, info, started, exclude_id=shape_id,
-        query_bof=query_bof, query_dna=query_dna,
+        query_bof=query_bof, query_dna=query_dna, query_covariance=query_covariance,
     )
 
 
@@ -221,6 +224,7 @@ def _rank(
     exclude_id: int | None = None,
     query_bof: np.ndarray | None = None,
     query_dna: np.ndarray | None = None,
+    query_covariance: np.ndarray | None = None,
 ) -> SearchResult:
     # a shape deleted while the query was computed must not come back (positions only: no copy of the index)
     eligible = np.isin(candidates.ids, services.index.snapshot().ids)
@@ -228,17 +232,19 @@ def _rank(
         eligible &= candidates.ids != exclude_id
     positions = np.flatnonzero(eligible)
     scores, ranking, reason = _ranking_scores(
-        services, candidates, distances, positions, query, query_bof, query_dna
+        services, candidates, distances, positions, query, query_bof, query_dna, query_covariance
     )
     order = positions[similarity.top_k(scores[positions], candidates.ids[positions], k)]
     if not np.isfinite(distances[order]).all():  # coarse-to-fine left too few candidates: shapes deleted meanwhile
         raise ServiceUnavailable("the library changed while the query was scored; search again")
     excluded = exclude_id is not None and candidates.position(exclude_id) is not None
+    names = _names(services, candidates.ids[order].tolist())
+    order = [i for i in order if int(candidates.ids[i]) in names]  # a shape deleted since the index was read
     matches = [
         RankedShape(
             rank=rank,
             shape_id=int(candidates.ids[i]),
-            name=str(candidates.names[i]),
+            name=names[int(candidates.ids[i])],
             label=candidates.labels[i],
             distance=float(distances[i]),
             has_thumbnail=bool(candidates.thumbnails[i]),
@@ -260,6 +266,15 @@ def _rank(
     )
 
 
+def _names(services: Services, ids: list[int]) -> dict[int, str]:
+    """The names of the shapes ``ids`` (the matches of one search; the index holds none), one indexed read."""
+    if not ids:
+        return {}
+    with services.reader() as session:
+        rows = session.execute(select(Shape.id, Shape.name).where(Shape.id.in_(ids))).all()
+    return {int(r.id): str(r.name) for r in rows}
+
+
 def _ranking_scores(
     services: Services,
     candidates: IndexSnapshot,
@@ -268,13 +283,14 @@ def _ranking_scores(
     query: QueryInfo,
     query_bof: np.ndarray | None,
     query_dna: np.ndarray | None = None,
+    query_covariance: np.ndarray | None = None,
 ) -> tuple[np.ndarray, str, str | None]:
     """What ``positions`` are ranked by: eq. 9 (``"raw"``), or for a complete query under a preset that fuses,
-    ``fuse(eq. 9, L1 bag-of-features distance, fusion, also=[(Shape-DNA distance, dna_fusion)])`` over the
-    candidates with a finite distance, each row standardised over them (``"fused"``; +inf elsewhere, as the
-    scorer's non-candidates). Without a Shape-DNA for the query or some candidate (stored before it existed), the
-    bag-of-features keeps its share of the weight alone (`without_shape_dna`). The reason, when the preset fuses
-    but this query is ranked raw or without Shape-DNA."""
+    ``fuse(eq. 9, L1 bag-of-features distance, fusion, also=[(Shape-DNA distance, dna_fusion), (covariance
+    distance, covariance_fusion)])`` over the candidates with a finite distance, each row standardised over them
+    (``"fused"``; +inf elsewhere, as the scorer's non-candidates). Without a Shape-DNA or a covariance for the
+    query or some candidate (stored before it existed), the others keep their proportions (`without`). The
+    reason, when the preset fuses but this query is ranked raw or without one of them."""
     ranking = PRESET_RANKINGS[services.params.preset]
     if ranking.fusion == 0:
         return distances, "raw", None
@@ -288,18 +304,30 @@ def _ranking_scores(
     histograms = candidates.bof[scored]
     if not np.isfinite(histograms).all():
         return distances, "raw", "some candidates were stored without a bag-of-features: run `sparseshape reindex`"
+    dnas = candidates.shape_dna[scored]
+    covariances = candidates.covariance[scored]
+    no_dna = ranking.dna_fusion > 0 and not _all_finite(query_dna, dnas)
+    no_covariance = ranking.covariance_fusion > 0 and not _all_finite(query_covariance, covariances)
+    ranking = without(ranking, shape_dna=no_dna, covariance=no_covariance)
+    missing = [name for name, gone in (("Shape-DNA", no_dna), ("a descriptor covariance", no_covariance)) if gone]
     reason = None
+    if missing:
+        reason = (f"some shapes were stored without {' or '.join(missing)}: fused without it; run "
+                  "`sparseshape reindex`")
     also: list[tuple[np.ndarray, float]] = []
     if ranking.dna_fusion > 0:
-        dnas = candidates.shape_dna[scored]
-        if query_dna is None or not np.isfinite(query_dna).all() or not np.isfinite(dnas).all():
-            ranking = without_shape_dna(ranking)
-            reason = ("some shapes were stored without Shape-DNA: fused with the bag-of-features alone; run "
-                      "`sparseshape reindex`")
-        else:
-            also = [(shape_dna_distances(query_dna, dnas)[0], ranking.dna_fusion)]
+        assert query_dna is not None
+        also.append((shape_dna_distances(query_dna, dnas)[0], ranking.dna_fusion))
+    if ranking.covariance_fusion > 0:
+        assert query_covariance is not None
+        also.append((covariance_distances(query_covariance, covariances), ranking.covariance_fusion))
     scores = np.full(distances.shape, np.inf)
     scores[scored] = fuse(
         distances[scored], l1_distances(query_bof, histograms), ranking.fusion, also=also, scale=ranking.fusion_scale
     )
     return scores, "fused", reason
+
+
+def _all_finite(query: np.ndarray | None, candidates: np.ndarray) -> bool:
+    """Whether a global descriptor exists for the query and every candidate (NaN rows: stored before it did)."""
+    return query is not None and bool(np.isfinite(query).all()) and bool(np.isfinite(candidates).all())

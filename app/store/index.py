@@ -20,17 +20,23 @@ from sqlalchemy.orm import Session
 
 from app.store.models import Dictionary, Shape, ShapeStatus
 from sparseshape.bof import N_SHAPE_DNA, N_WORDS
+from sparseshape.covariance import covariance_length
 
 
 @dataclass(frozen=True)
 class IndexSnapshot:
+    """What a search ranks by, one row per ready shape. Names are not held (a name is up to 255 characters, more
+    than a shape's dictionary): a search reads those of its matches (`app.services.search`)."""
+
     ids: np.ndarray  # (S,) int64, ascending
     dictionaries: np.ndarray  # (S, d, K) float32, C-contiguous
     labels: np.ndarray  # (S,) object (str or None)
-    names: np.ndarray  # (S,) object
     thumbnails: np.ndarray  # (S,) bool: a thumbnail blob exists
     bof: np.ndarray  # (S, N_WORDS) float32: bag-of-features histograms (sparseshape.bof), NaN rows where none
     shape_dna: np.ndarray  # (S, N_SHAPE_DNA) float32: Shape-DNA (sparseshape.bof), NaN rows where none
+    # (S, d (d + 1) / 2) float16 (the values `sparseshape.covariance` rounds to): the log-covariance of each shape's
+    # descriptors, NaN rows where none
+    covariance: np.ndarray
 
     @property
     def size(self) -> int:
@@ -53,10 +59,10 @@ class IndexSnapshot:
             self.ids[mask],
             np.ascontiguousarray(self.dictionaries[mask]),
             self.labels[mask],
-            self.names[mask],
             self.thumbnails[mask],
             self.bof[mask],
             self.shape_dna[mask],
+            self.covariance[mask],
         )
 
     def position(self, shape_id: int) -> int | None:
@@ -69,10 +75,10 @@ def empty_snapshot(n_times: int = 10, n_atoms: int = 12) -> IndexSnapshot:
         np.zeros(0, dtype=np.int64),
         np.zeros((0, n_times, n_atoms), dtype=np.float32),
         np.zeros(0, dtype=object),
-        np.zeros(0, dtype=object),
         np.zeros(0, dtype=bool),
         np.zeros((0, N_WORDS), dtype=np.float32),
         np.zeros((0, N_SHAPE_DNA), dtype=np.float32),
+        np.zeros((0, covariance_length(n_times)), dtype=np.float16),
     )
 
 
@@ -139,8 +145,8 @@ class ShapeIndex:
         snap = self._snapshot
         # rows touched since the watermark (>=, and a small overlap: equal timestamps from another writer)
         query = self._searchable(
-            Shape.id, Shape.name, Shape.label, Shape.thumbnail_key, Dictionary.data, Dictionary.n_times,
-            Dictionary.n_atoms, Dictionary.bof, Dictionary.shape_dna,
+            Shape.id, Shape.label, Shape.thumbnail_key, Dictionary.data, Dictionary.n_times,
+            Dictionary.n_atoms, Dictionary.bof, Dictionary.shape_dna, Dictionary.covariance,
         ).order_by(Shape.id)
         if self._watermark is not None and snap.size:
             query = query.where(Shape.updated_at >= self._watermark - timedelta(seconds=1))
@@ -164,10 +170,10 @@ class ShapeIndex:
             snap = empty_snapshot(*((fresh[0].n_times, fresh[0].n_atoms) if fresh else (10, 12)))
         new_dicts = _dictionaries(fresh, snap.dictionaries.shape[1:])
         labels = _objects(_shared([r.label for r in fresh]))
-        names = _objects([r.name for r in fresh])
         thumbnails = np.array([bool(r.thumbnail_key) for r in fresh], dtype=bool)
         bofs = _vectors(fresh, "bof", N_WORDS)
         dnas = _vectors(fresh, "shape_dna", N_SHAPE_DNA)
+        covariances = _vectors(fresh, "covariance", snap.covariance.shape[1]).astype(np.float16)
         added = ~np.isin(new_ids, snap.ids)
         if (keep | reread).all() and (snap.size == 0 or not added.any() or new_ids[added][0] > snap.ids[-1]):
             # the usual case: nothing gone and new shapes above every held id (they become ready in id order):
@@ -175,8 +181,8 @@ class ShapeIndex:
             at = np.searchsorted(snap.ids, new_ids[~added])
             columns = []
             for old, new in ((snap.ids, new_ids), (snap.dictionaries, new_dicts), (snap.labels, labels),
-                             (snap.names, names), (snap.thumbnails, thumbnails), (snap.bof, bofs),
-                             (snap.shape_dna, dnas)):
+                             (snap.thumbnails, thumbnails), (snap.bof, bofs),
+                             (snap.shape_dna, dnas), (snap.covariance, covariances)):
                 if not old.size:  # the first load: no copy at all
                     columns.append(new)
                     continue
@@ -191,10 +197,10 @@ class ShapeIndex:
                 ids[order],
                 np.ascontiguousarray(np.concatenate([snap.dictionaries[keep], new_dicts])[order]),
                 np.concatenate([snap.labels[keep], labels])[order],
-                np.concatenate([snap.names[keep], names])[order],
                 np.concatenate([snap.thumbnails[keep], thumbnails])[order],
                 np.concatenate([snap.bof[keep], bofs])[order],
                 np.concatenate([snap.shape_dna[keep], dnas])[order],
+                np.concatenate([snap.covariance[keep], covariances])[order],
             )
         self._count, self._watermark = count, newest
 
@@ -219,7 +225,8 @@ def _dictionaries(rows: Sequence[Any], shape: tuple[int, ...]) -> np.ndarray:
 
 
 def _vectors(rows: Sequence[Any], column: str, length: int) -> np.ndarray:
-    """(len(rows), length) float32 from each row's ``column`` blob (a global descriptor, `sparseshape.bof`); a
+    """(len(rows), length) float32 from each row's ``column`` blob (a global descriptor, `sparseshape.bof` or
+    `sparseshape.covariance`); a
     NaN row for a dictionary stored without one."""
     out = np.full((len(rows), length), np.nan, dtype=np.float32)
     for i, r in enumerate(rows):

@@ -123,6 +123,9 @@ class Dictionary(Base):
     # float32 (30,): its Shape-DNA (sparseshape.bof.shape_dna), beside the histogram; NULL as ``bof`` is, and for
     # shapes described before the column
     shape_dna: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
+    # float32 (n_times (n_times + 1) / 2,): the log-covariance of its descriptors (sparseshape.covariance), beside
+    # them; NULL as ``bof`` is, and for shapes described before the column
+    covariance: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
     created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
 
 

@@ -114,10 +114,11 @@ class ShapeRepository:
 
     def put_dictionary(
         self, shape_id: int, params_version: str, dictionary: np.ndarray, training_error: float | None,
-        bof: np.ndarray | None = None, shape_dna: np.ndarray | None = None,
+        bof: np.ndarray | None = None, shape_dna: np.ndarray | None = None, covariance: np.ndarray | None = None,
     ) -> None:
-        """Replace the shape's dictionary for this params version (idempotent on re-run); ``bof`` and
-        ``shape_dna`` are the shape's global descriptors (`sparseshape.bof`), None for a shape with a boundary."""
+        """Replace the shape's dictionary for this params version (idempotent on re-run); ``bof``, ``shape_dna``
+        and ``covariance`` are the shape's global descriptors (`sparseshape.bof`, `sparseshape.covariance`), None
+        when its preset does not fuse."""
         array = np.ascontiguousarray(dictionary, dtype=np.float32)
         self.session.execute(
             delete(Dictionary).where(
@@ -134,6 +135,7 @@ class ShapeRepository:
                 training_error=training_error,
                 bof=_float32_bytes(bof),
                 shape_dna=_float32_bytes(shape_dna),
+                covariance=_float32_bytes(covariance),
             )
         )
         self.session.flush()

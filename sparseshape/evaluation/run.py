@@ -38,12 +38,13 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from sparseshape import bof, calibration
+from sparseshape.covariance import covariance_distances, log_covariance
 from sparseshape.evaluation import baselines, measures, metrics
 from sparseshape.evaluation.cache import StageKeys, code_digest, dictionary_key
 from sparseshape.evaluation.intervals import RESAMPLES
 from sparseshape.evaluation.measures import DEFAULT_KINDS, KINDS, MODES, PARTIAL, query_id
 from sparseshape.evaluation.report import METHODS, EvaluationReport
-from sparseshape.evaluation.scoring import Scoring, score_task
+from sparseshape.evaluation.scoring import COVARIANCE, Scoring, score_task
 from sparseshape.evaluation.tasks import (
     QueryJob,
     database_task,
@@ -241,16 +242,21 @@ def run_evaluation(
         vocabulary = baselines.learn_vocabulary([r["hks"] for _, r in database], seed=seed)
         db_bof = np.stack([baselines.bag_of_features(r["hks"], vocabulary) for _, r in database])
         db_dna = np.stack([r["dna"] for _, r in database])
+        db_covariance = np.stack([log_covariance(r["descriptors"]) for _, r in database])
         sweep_plan = _SweepPlan(sweep_sparsities, sweep_atoms, sweep_classes, sweep_max_iter)
         swept = _sweep_stacks(run, database, stack, sweep_plan, seed) if sweep else None
-        scoring = _scoring(params, stack, swept, ranking.trim)
+        # a partial query's covariance row only where a ranking fuses partial queries with it (scope "all")
+        fuses_covariance = ranking.covariance_fusion > 0 and ranking.fuses(has_boundary=True)
+        scoring = _scoring(params, stack, swept, ranking.trim, db_covariance if fuses_covariance else None)
         complete = library = None
         if "complete" in plan.kinds or ranking.calibration != "none" or ranking.expansion > 0:
             with run.timed("complete"):
                 complete = _score(run, stack, [r["descriptors"] for _, r in database], "complete shapes")
         calibrator = _calibrator(run, stack, complete, [s.sha256 for s, _ in database])
         if complete is not None:
-            library = _complete_ranking(run, complete, db_dna, _shipped_bof(database, ranking), calibrator)
+            library = _complete_ranking(
+                run, complete, db_dna, _shipped_bof(database, ranking), calibrator, db_covariance
+            )
         records = _partial_queries(
             run, database, plan, scoring, vocabulary, (db_bof, db_dna), swept, calibrator, library
         )
@@ -304,7 +310,9 @@ def _describe_database(run: _Run, shapes: list[_Shape]) -> list[Described]:
     return database
 
 
-def _scoring(params: Params, stack: np.ndarray, swept: _Sweep | None, trim: float) -> Scoring:
+def _scoring(
+    params: Params, stack: np.ndarray, swept: _Sweep | None, trim: float, covariances: np.ndarray | None = None
+) -> Scoring:
     """What every query is scored against: the run's dictionaries, and each sweep setting's."""
     stacks = {"ours": stack}
     sparsity = {"ours": params.sparsity}
@@ -312,7 +320,7 @@ def _scoring(params: Params, stack: np.ndarray, swept: _Sweep | None, trim: floa
         for n_atoms, t in swept.settings:
             name = _sweep_name(n_atoms, t)
             stacks[name], sparsity[name] = swept.stacks[name], t
-    return Scoring(stacks=stacks, sparsity=sparsity, coding=params.coding, trim=trim)
+    return Scoring(stacks=stacks, sparsity=sparsity, coding=params.coding, trim=trim, covariances=covariances)
 
 
 def _partial_queries(
@@ -352,9 +360,9 @@ def _partial_queries(
             if run.ranking.calibrates(has_boundary=True):
                 assert calibrator is not None
                 ours = calibrator(ours, i)
-            if run.ranking.fuses(has_boundary=True):  # scope "all": Shape-DNA joins as for complete queries
-                dna_weight = run.ranking.dna_fusion
-                also = [(dna, dna_weight)] if dna_weight > 0 else []
+            if run.ranking.fuses(has_boundary=True):  # scope "all": as for complete queries
+                covariance = level["distances"].get(COVARIANCE)
+                also = _global_rows(run.ranking, dna, covariance)
                 ours = fuse(ours, bof, run.ranking.fusion, exclude=i, also=also, scale=run.ranking.fusion_scale)
             if run.ranking.expansion > 0:
                 assert library is not None
@@ -430,9 +438,11 @@ def _complete_ranking(
     db_dna: np.ndarray,
     shipped_bof: np.ndarray | None = None,
     calibrator: Calibrator | None = None,
+    covariances: np.ndarray | None = None,
 ) -> np.ndarray:
     """How each database shape, as a complete query, ranks the others under ``run.ranking`` before any query
-    expansion: row i, lower is nearer; the diagonal means nothing."""
+    expansion: row i, lower is nearer; the diagonal means nothing. ``covariances``: the shapes'
+    `sparseshape.covariance.log_covariance` rows, which a ranking with ``covariance_fusion`` fuses."""
     ours = symmetrised(complete) if run.ranking.symmetric else complete
     if run.ranking.calibrates(has_boundary=False):
         assert calibrator is not None
@@ -440,13 +450,28 @@ def _complete_ranking(
     if shipped_bof is not None:
         dna = baselines.shape_dna_distances(db_dna, db_dna)
         fused_with = baselines.l1_distances(shipped_bof, shipped_bof)
-        weight, dna_weight = run.ranking.fusion, run.ranking.dna_fusion
+        between = None
+        if covariances is not None and run.ranking.covariance_fusion > 0:
+            between = np.stack([covariance_distances(c, covariances) for c in covariances])
         ours = np.stack([
-            fuse(row, fused_with[i], weight, i, also=[(dna[i], dna_weight)] if dna_weight > 0 else [],
-                 scale=run.ranking.fusion_scale)
+            fuse(row, fused_with[i], run.ranking.fusion, i, scale=run.ranking.fusion_scale,
+                 also=_global_rows(run.ranking, dna[i], None if between is None else between[i]))
             for i, row in enumerate(ours)
         ])
     return ours
+
+
+def _global_rows(
+    ranking: Ranking, dna: np.ndarray, covariance: np.ndarray | None
+) -> list[tuple[np.ndarray, float]]:
+    """The Shape-DNA and covariance rows a query's eq. 9 row is fused with beside the bag-of-features (`fuse`'s
+    ``also``), each with its weight, where the ranking gives it one."""
+    rows = [(dna, ranking.dna_fusion)] if ranking.dna_fusion > 0 else []
+    if ranking.covariance_fusion > 0:
+        if covariance is None:
+            raise ValueError("covariance_fusion needs the covariance distances of the query")
+        rows.append((covariance, ranking.covariance_fusion))
+    return rows
 
 
 def _complete_queries(

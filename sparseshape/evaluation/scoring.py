@@ -11,8 +11,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sparseshape.covariance import covariance_distances, log_covariance
 from sparseshape.ranking import trimmed_mean
 from sparseshape.similarity import distance, reconstruction_errors, score_many
+
+# The key of a query's covariance row among its rows (`Scoring.partial_rows`); never a stack's name.
+COVARIANCE = "covariance"
 
 
 @dataclass(frozen=True, eq=False)
@@ -20,20 +24,26 @@ class Scoring:
     """Stacks of dictionaries every query is scored against, by name: the run's own ("ours") and the sweep's.
 
     ``trim < 1`` (`sparseshape.ranking.Ranking.trim`) scores partial queries by the trimmed mean of their
-    descriptors' errors; complete shapes are always scored by the plain mean.
+    descriptors' errors; complete shapes are always scored by the plain mean. With ``covariances`` (the database
+    shapes' `sparseshape.covariance.log_covariance`, one row each), a query also gets its row of covariance
+    distances, ``"covariance"`` (a global descriptor a ranking may fuse, `sparseshape.ranking.Ranking`).
     """
 
     stacks: dict[str, np.ndarray]  # name -> (n_shapes, n_times, n_atoms) float32
     sparsity: dict[str, int]
     coding: str
     trim: float = 1.0
+    covariances: np.ndarray | None = None
 
     def partial_rows(self, descriptors: np.ndarray) -> dict[str, np.ndarray]:
-        """One partial query's distance row to every stack."""
-        return {
+        """One partial query's distance row to every stack (and to the covariances, when given)."""
+        rows = {
             name: score_rows(stack, descriptors, self.sparsity[name], self.coding, self.trim)
             for name, stack in self.stacks.items()
         }
+        if self.covariances is not None:
+            rows[COVARIANCE] = covariance_distances(log_covariance(descriptors), self.covariances)
+        return rows
 
 
 def score_task(stack: np.ndarray, descriptor_sets: list[np.ndarray], sparsity: int, coding: str) -> np.ndarray:

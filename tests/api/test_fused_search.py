@@ -1,10 +1,11 @@
-"""Complete queries are ranked by eq. 9 fused with the HKS bag-of-features and Shape-DNA; partial queries, and
-libraries with shapes stored before the histogram existed, by eq. 9 alone; shapes stored before Shape-DNA existed,
-by eq. 9 fused with the histogram alone. Through real HTTP (a live uvicorn and a worker), on SQLite.
+"""Complete queries are ranked by eq. 9 fused with the HKS bag-of-features, Shape-DNA and the covariance of the
+shape's descriptors; partial queries, and libraries with shapes stored before the histogram existed, by eq. 9
+alone; shapes stored before Shape-DNA or the covariance existed, by the fusion without it. Through real HTTP (a
+live uvicorn and a worker), on SQLite.
 
-The expected order is recomputed here from what the service stored: each shape's histogram and Shape-DNA
-(``dictionaries.bof``, ``dictionaries.shape_dna``), the query's own (the same function on the same cleaned mesh),
-and the eq. 9 distances the response reports.
+The expected order is recomputed here from what the service stored: each shape's histogram, Shape-DNA and
+covariance (``dictionaries.bof``, ``dictionaries.shape_dna``, ``dictionaries.covariance``), the query's own (the
+same functions on the same cleaned mesh), and the eq. 9 distances the response reports.
 """
 
 import time
@@ -13,8 +14,9 @@ import numpy as np
 import sqlalchemy as sa
 
 from app.store.models import utcnow
-from sparseshape import load_mesh
+from sparseshape import describe_query, load_mesh
 from sparseshape.bof import N_SHAPE_DNA, global_descriptors, l1_distances, shape_dna_distances
+from sparseshape.covariance import covariance_distances, covariance_length, log_covariance
 from sparseshape.ranking import PRESET_RANKINGS, fuse
 from tests.conftest import SHAPE_CLASSES, mesh_bytes, procedural_mesh
 
@@ -50,11 +52,13 @@ def test_complete_queries_are_fused_and_partial_ones_raw(make_settings, live_ser
     service.wait_status(ids, "ready", timeout=180)
     assert service.client.get(f"/v1/shapes/{ids[-1]}").json()["boundary_vertices_excluded"] > 0
     engine = sa.create_engine(settings.resolved_database_url)
-    stored, dnas = _stored(engine, "bof"), _stored(engine, "shape_dna")
+    stored, dnas, covs = _stored(engine, "bof"), _stored(engine, "shape_dna"), _stored(engine, "covariance")
     assert all(stored[i] is not None and stored[i].shape == (64,) for i in ids)  # open or closed: all have one
     assert all(dnas[i] is not None and dnas[i].shape == (N_SHAPE_DNA,) for i in ids)
+    params = settings.params()
+    assert all(covs[i] is not None and covs[i].shape == (covariance_length(params.n_times),) for i in ids)
     ranking = PRESET_RANKINGS["robust"]
-    assert ranking.fusion > 0 and ranking.dna_fusion > 0
+    assert ranking.fusion > 0 and ranking.dna_fusion > 0 and ranking.covariance_fusion > 0
 
     query = mesh_bytes("torus", 2)
     body = _search_all(service, query, len(ids))
@@ -62,9 +66,12 @@ def test_complete_queries_are_fused_and_partial_ones_raw(make_settings, live_ser
     order = [m["shape_id"] for m in body["matches"]]
     distances = np.array([m["distance"] for m in body["matches"]])
     own = global_descriptors(load_mesh(query, "off"))
+    own_cov = log_covariance(describe_query(load_mesh(query, "off"), params).descriptors)
     bof = l1_distances(own.histogram, np.stack([stored[i] for i in order]))
     dna = shape_dna_distances(own.shape_dna, np.stack([dnas[i] for i in order]))[0]
-    fused = fuse(distances, bof, ranking.fusion, also=[(dna, ranking.dna_fusion)], scale=ranking.fusion_scale)
+    cov = covariance_distances(own_cov, np.stack([covs[i] for i in order]))
+    also = [(dna, ranking.dna_fusion), (cov, ranking.covariance_fusion)]
+    fused = fuse(distances, bof, ranking.fusion, also=also, scale=ranking.fusion_scale)
     expected = np.array(order)[np.lexsort((order, fused))]
     assert order == expected.tolist()
     assert body["matches"][0]["label"] == "torus"
@@ -78,23 +85,30 @@ def test_complete_queries_are_fused_and_partial_ones_raw(make_settings, live_ser
     raw = [m["distance"] for m in partial["matches"]]
     assert raw == sorted(raw)
 
-    # a shape stored before Shape-DNA: the complete query is fused with the histogram alone, and says why
-    with engine.begin() as connection:
-        connection.execute(sa.text("UPDATE dictionaries SET shape_dna = NULL WHERE shape_id = :id"), {"id": ids[2]})
-        touch = sa.text("UPDATE shapes SET updated_at = :now WHERE id = :id")  # so that the index re-reads it
-        connection.execute(touch, {"id": ids[2], "now": utcnow()})
-    deadline = time.monotonic() + 10
-    while (body := _search_all(service, query, len(ids)))["ranking_reason"] is None:
-        assert time.monotonic() < deadline, "the index did not pick up the change"
-        time.sleep(0.2)
-    assert body["ranking"] == "fused" and "Shape-DNA" in body["ranking_reason"]
-    assert "reindex" in body["ranking_reason"]
-    order = [m["shape_id"] for m in body["matches"]]
-    distances = np.array([m["distance"] for m in body["matches"]])
-    bof = l1_distances(own.histogram, np.stack([stored[i] for i in order]))
-    # the histogram's share of the global weight: a half, robust's fusion before Shape-DNA
-    fused = fuse(distances, bof, 0.5, scale=ranking.fusion_scale)
-    assert order == np.array(order)[np.lexsort((order, fused))].tolist()
+    # a shape stored before Shape-DNA: the complete query is fused without it (the rest a third each), and says
+    # why; then one stored before the covariance too: eq. 9 and the histogram a half each, robust's first fusion
+    for column, shape_id, expected_weights in (("shape_dna", ids[2], (1 / 3, 0, 1 / 3)),
+                                               ("covariance", ids[3], (0.5, 0, 0))):
+        with engine.begin() as connection:
+            connection.execute(sa.text(f"UPDATE dictionaries SET {column} = NULL WHERE shape_id = :id"),
+                               {"id": shape_id})
+            touch = sa.text("UPDATE shapes SET updated_at = :now WHERE id = :id")  # so that the index re-reads it
+            connection.execute(touch, {"id": shape_id, "now": utcnow()})
+        deadline = time.monotonic() + 10
+        wanted = "covariance" if column == "covariance" else "Shape-DNA"
+        while wanted not in ((body := _search_all(service, query, len(ids)))["ranking_reason"] or ""):
+            assert time.monotonic() < deadline, "the index did not pick up the change"
+            time.sleep(0.2)
+        assert body["ranking"] == "fused" and "reindex" in body["ranking_reason"]
+        order = [m["shape_id"] for m in body["matches"]]
+        distances = np.array([m["distance"] for m in body["matches"]])
+        bof = l1_distances(own.histogram, np.stack([stored[i] for i in order]))
+        bof_weight, _, cov_weight = expected_weights
+        also = []
+        if cov_weight:
+            also = [(covariance_distances(own_cov, np.stack([covs[i] for i in order])), cov_weight)]
+        fused = fuse(distances, bof, bof_weight, also=also, scale=ranking.fusion_scale)
+        assert order == np.array(order)[np.lexsort((order, fused))].tolist()
 
     # a shape stored before the histogram too: the complete query falls back to eq. 9, and says why
     with engine.begin() as connection:
@@ -119,9 +133,10 @@ def _search_all(service, data: bytes, n: int) -> dict:
     return body
 
 
-def test_shape_dna_decides_between_two_candidates_that_eq9_and_the_histogram_tie():
-    """The ranking step alone: two candidates equal in eq. 9 and in bag-of-features distance are told apart by
-    Shape-DNA; without a Shape-DNA for one of them the fusion leaves it out and says so."""
+def test_shape_dna_and_the_covariance_decide_between_candidates_that_eq9_and_the_histogram_tie():
+    """The ranking step alone: candidates equal in eq. 9 and in bag-of-features distance are told apart by
+    Shape-DNA, and by the covariance; without one of them for some candidate the fusion leaves it out and says
+    so."""
     from types import SimpleNamespace
 
     from app.services.queries import QueryInfo
@@ -132,18 +147,29 @@ def test_shape_dna_decides_between_two_candidates_that_eq9_and_the_histogram_tie
     histograms = np.full((n, 64), 1 / 64, dtype=np.float32)
     weyl = (4 * np.pi * np.arange(1, N_SHAPE_DNA + 1)).astype(np.float32)
     dnas = np.stack([weyl * 1.5, weyl * 1.01, weyl * 2.0])  # the query's is weyl: candidate 1 is nearest
+    covariances = np.zeros((n, covariance_length(10)), np.float32)
+    covariances[:, 0] = [0.5, 0.5, 0.1]  # the query's is 0: candidate 2 is nearest
     candidates = IndexSnapshot(
         np.arange(1, n + 1), np.zeros((n, 10, 12), np.float32), np.array(["a"] * n, dtype=object),
-        np.array(["x"] * n, dtype=object), np.zeros(n, bool), histograms, dnas,
+        np.zeros(n, bool), histograms, dnas, covariances,
     )
     distances = np.array([0.1, 0.1, 0.1])
     services = SimpleNamespace(params=SimpleNamespace(preset="robust"))
     query = QueryInfo(vertices=10, faces=16, descriptors=10, boundary_vertices_excluded=0, components_removed=0,
                       area=1.0)
-    scores, ranking, reason = _ranking_scores(services, candidates, distances, np.arange(n), query,
-                                              histograms[0], weyl)
-    assert ranking == "fused" and reason is None and int(np.argmin(scores)) == 1
+    own_cov = np.zeros(covariance_length(10), np.float32)
+
+    def rank(query_covariance=own_cov):
+        return _ranking_scores(services, candidates, distances, np.arange(n), query, histograms[0], weyl,
+                               query_covariance)
+
+    scores, ranking, reason = rank()
+    assert ranking == "fused" and reason is None
+    without_covariance, _, reason = rank(query_covariance=None)  # none for the query: Shape-DNA decides
+    assert "covariance" in reason and int(np.argmin(without_covariance)) == 1
+    assert not np.allclose(scores, without_covariance)  # the covariance counted when there was one
     candidates.shape_dna[1] = np.nan
-    scores, ranking, reason = _ranking_scores(services, candidates, distances, np.arange(n), query,
-                                              histograms[0], weyl)
-    assert ranking == "fused" and "Shape-DNA" in reason and np.allclose(scores, scores[0])
+    scores, ranking, reason = rank()  # no Shape-DNA for candidate 1: the covariance decides
+    assert ranking == "fused" and "Shape-DNA" in reason and int(np.argmin(scores)) == 2
+    scores, _, reason = rank(query_covariance=None)  # neither: nothing tells them apart
+    assert "Shape-DNA or a descriptor covariance" in reason and np.allclose(scores, scores[0])

@@ -143,26 +143,27 @@ def test_reindex_redescribes_other_params_versions_and_resumes(make_settings, ba
 def test_reindex_also_redescribes_shapes_stored_without_a_global_descriptor(make_settings, backend):
     import numpy as np
 
-    settings = make_settings(backend)  # robust: complete queries are fused with the histogram and Shape-DNA
+    settings = make_settings(backend)  # robust: complete queries fused with the histogram, Shape-DNA, covariance
     target = settings.params().version
     engine = make_engine(settings)
     writer = session_factory(engine, write=True)
     blobs = BlobStore(settings.data_dir)
-    histogram, dna = np.full(64, 1 / 64), np.arange(1, 31, dtype=np.float32)
-    stored = ((57, 0, None, None), (58, 0, histogram, dna), (59, 12, None, None), (60, 0, histogram, None))
+    histogram, dna, cov = np.full(64, 1 / 64), np.arange(1, 31, dtype=np.float32), np.zeros(55, np.float32)
+    stored = ((57, 0, None, None, None), (58, 0, histogram, dna, cov), (59, 12, None, None, None),
+              (60, 0, histogram, None, cov), (61, 0, histogram, dna, None))
     with transaction(writer) as session:
-        for variant, boundary, bof, shape_dna in stored:
+        for variant, boundary, bof, shape_dna, covariance in stored:
             shape, job = _shape(
                 session, blobs, mesh_bytes("torus", variant), status="ready", params_version=target,
                 boundary_vertices_excluded=boundary,
             )
             session.execute(update(Job).where(Job.id == job.id).values(status="done"))
             ShapeRepository(session).put_dictionary(
-                shape.id, target, np.zeros((10, 12)), 0.0, bof=bof, shape_dna=shape_dna
+                shape.id, target, np.zeros((10, 12)), 0.0, bof=bof, shape_dna=shape_dna, covariance=covariance
             )
-    # every shape without a histogram or without Shape-DNA, the open one (boundary 12) too: it is a candidate of
-    # complete queries like any other; the one with both is current
-    assert "3 shape(s) to re-describe, 3 job(s) queued now" in _cli(settings, "reindex", "--no-wait").stdout
+    # every shape without a histogram, a Shape-DNA or a descriptor covariance, the open one (boundary 12) too: it
+    # is a candidate of complete queries like any other; the one with all three is current
+    assert "4 shape(s) to re-describe, 4 job(s) queued now" in _cli(settings, "reindex", "--no-wait").stdout
     engine.dispose()
 
 
