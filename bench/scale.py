@@ -111,17 +111,17 @@ def index_bytes(dictionaries: np.ndarray, row_labels: list[str]) -> dict:
     S = dictionaries.shape[0]
     ids = np.arange(1, S + 1, dtype=np.int64)
     labels = _objects(_shared([(label + " ")[:-1] for label in row_labels]))  # a new str per row read
-    bof = np.full((S, N_WORDS), np.nan, dtype=np.float32)
+    bof = np.full((S, N_WORDS), np.nan, dtype=np.float16)
     dna = np.full((S, N_SHAPE_DNA), np.nan, dtype=np.float32)
     covariance = np.full((S, covariance_length(dictionaries.shape[1])), np.nan, dtype=np.float16)
-    snapshot = IndexSnapshot(ids, dictionaries, labels, np.zeros(S, dtype=bool), bof, dna, covariance)
+    snapshot = IndexSnapshot(ids, dictionaries, labels, np.zeros(S, dtype=bool), bof, dna, covariance, covariance)
 
     def strings(column: np.ndarray) -> int:
         distinct = {id(v): v for v in column.tolist() if v is not None}
         return column.nbytes + sum(-(-sys.getsizeof(v) // 8) * 8 for v in distinct.values())
 
     parts = {name: int(getattr(snapshot, name).nbytes)
-             for name in ("ids", "dictionaries", "thumbnails", "bof", "shape_dna", "covariance")}
+             for name in ("ids", "dictionaries", "thumbnails", "bof", "shape_dna", "covariance", "version_covariance")}
     parts["labels"] = strings(snapshot.labels)
     return {"index_bytes": sum(parts.values()), "index_bytes_by_column": parts}
 

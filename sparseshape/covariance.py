@@ -9,7 +9,8 @@ triangle of ``log C``, off-diagonal entries times sqrt(2).
 
 It sees how a shape's descriptors vary together, which a dictionary of 12 atoms coded two at a time summarises
 only coarsely; measured alone on complete queries it is ahead of eq. 9, HKS-BoF and Shape-DNA on watertight07
-(docs/evaluation.md "The covariance of a shape's own descriptors").
+(docs/evaluation.md "The covariance of a shape's own descriptors"). A partial query is compared with the nearer
+of a candidate's own covariance and that of its partial version (`partial_distances`).
 """
 
 from __future__ import annotations
@@ -62,3 +63,13 @@ def covariance_distances(query: np.ndarray, database: np.ndarray) -> np.ndarray:
     if q.ndim != 1 or db.ndim != 2 or db.shape[1] != q.shape[0]:
         raise ValueError(f"query (n,) and database (S, n) differ: {q.shape} and {db.shape}")
     return np.linalg.norm(db - q[None, :], axis=1)
+
+
+def partial_distances(query: np.ndarray, own: np.ndarray, versions: np.ndarray) -> np.ndarray:
+    """Distance of a *partial* query's `log_covariance` vector to each candidate: to the nearer of the candidate's
+    own covariance and its partial version's (``versions``, the descriptors its dictionary also learned from,
+    `Params.augment`; a NaN row where it has none, which leaves its own). A part of a shape lacks the descriptors
+    of what is missing, so its covariance is nearer a version with parts missing than the whole's."""
+    d_own = covariance_distances(query, own)
+    d_versions = covariance_distances(query, versions)
+    return np.where(np.isnan(d_versions), d_own, np.minimum(d_own, d_versions))

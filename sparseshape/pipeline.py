@@ -309,6 +309,9 @@ class ShapeDescription:
     pieces : tuple of PieceInfo
         What was done with each connected piece, in the order of the descriptors' rows (one entry for a connected
         mesh).
+    version_descriptors : ndarray of shape (n, n_times), float32, or None
+        The descriptors of the shape's partial versions that K-SVD learned from beside its own (`Params.augment`;
+        None without it, and from `describe_query`).
     """
 
     descriptors: np.ndarray
@@ -325,6 +328,7 @@ class ShapeDescription:
     ksvd_iterations: int | None = None
     timings: dict[str, float] = field(default_factory=dict)
     pieces: tuple[PieceInfo, ...] = ()
+    version_descriptors: np.ndarray | None = None
 
     @property
     def n_descriptors(self) -> int:
@@ -362,10 +366,11 @@ def describe(mesh: Mesh, params: Params | None = None) -> ShapeDescription:
     params = params or Params()
     query = describe_query(mesh, params)
     timings = dict(query.timings)
-    training = query.descriptors
+    training, versions = query.descriptors, None
     if params.augment is not None:
         started = time.perf_counter()
-        training = training_descriptors(training, version_descriptors(mesh, params), params)
+        versions = version_descriptors(mesh, params)
+        training = training_descriptors(training, versions, params)
         timings["versions"] = time.perf_counter() - started
     started = time.perf_counter()
     learned = learn_dictionary(training, params)
@@ -376,6 +381,7 @@ def describe(mesh: Mesh, params: Params | None = None) -> ShapeDescription:
         training_error=float(learned.errors[-1]) if len(learned.errors) else None,
         ksvd_iterations=int(learned.n_iter),
         timings=timings,
+        version_descriptors=versions,
     )
 
 

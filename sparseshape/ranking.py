@@ -54,6 +54,10 @@ class Ranking:
         Weight of the log-Euclidean distance between the covariances of the two shapes' own descriptors
         (`sparseshape.covariance`) in the same fusion, ours weighing ``1 - fusion - dna_fusion -
         covariance_fusion``.
+    partial_covariance_fusion : float in [0, 1]
+        With ``scope="complete"``: a query *with* a boundary is fused too, with the covariance row alone at this
+        weight, its distance to each candidate that to the nearer of the candidate's own covariance and its
+        partial version's (`sparseshape.covariance.partial_distances`); 0: partial queries by eq. 9 alone.
     fusion_scale : {"std", "robust", "rank"}
         How each row is put on a common scale before the fusion (`standardised`): minus its mean over its
         standard deviation; minus its median over its scaled median absolute deviation; or how many candidates
@@ -93,6 +97,7 @@ class Ranking:
     expansion_weight: float = 0.5
     fusion_scale: str = "std"
     covariance_fusion: float = 0.0
+    partial_covariance_fusion: float = 0.0
 
     def __post_init__(self) -> None:
         if self.fusion_scale not in FUSION_SCALES:
@@ -113,6 +118,11 @@ class Ranking:
             raise ValueError(
                 f"covariance_fusion must be in [0, 1 - fusion - dna_fusion]; got {self.covariance_fusion}"
             )
+        if not 0 <= self.partial_covariance_fusion <= 1:
+            raise ValueError(f"partial_covariance_fusion must be in [0, 1]; got {self.partial_covariance_fusion}")
+        if self.partial_covariance_fusion > 0 and self.scope == "all":
+            raise ValueError("partial_covariance_fusion is for scope 'complete' (scope 'all' fuses partial queries "
+                             "as complete ones)")
         if self.sample_shapes < 0:
             raise ValueError(f"sample_shapes must be >= 0 (0: every library shape); got {self.sample_shapes}")
         if self.csls_k < 1:
@@ -129,6 +139,8 @@ class Ranking:
     def fuses(self, has_boundary: bool) -> bool:
         """Whether a query with (or without) a boundary is ranked by a fusion with the global descriptor."""
         fused = self.fusion > 0 or self.dna_fusion > 0 or self.covariance_fusion > 0
+        if has_boundary and self.partial_covariance_fusion > 0:
+            return True
         return fused and (self.scope == "all" or not has_boundary)
 
     def trims(self, has_boundary: bool) -> bool:
@@ -280,12 +292,15 @@ def expanded(
 # The ranking of each preset of `sparseshape.pipeline.PRESETS` (keyed by `Params.preset`). "robust" fuses complete
 # queries with the HKS bag-of-features, Shape-DNA (`sparseshape.bof`) and the covariance of the shape's own
 # descriptors (`sparseshape.covariance`), a quarter each: issue 13 item 7, docs/method.md "Complete queries: fused
-# with global descriptors" (the covariance since stop 32: pooled complete FT +0.017 [+0.011, +0.024]).
+# with global descriptors" (the covariance since stop 32: pooled complete FT +0.017 [+0.011, +0.024]); partial
+# queries with the covariance alone, a quarter, to the nearer of a candidate's own and its partial version's
+# (stop 32: pooled partial Top-3 +0.8 [+0.1, +1.6], Top-1 +1.9, on seed 0; see docs/evaluation.md).
 # robust's rows are put on a common scale by median and MAD (docs/method.md §7, docs/evaluation.md "How the fused
 # rows are scaled"): complete FT +0.004 to +0.005 pooled on three draws of the library's versions
 PRESET_RANKINGS: dict[str, Ranking] = {
     "paper": Ranking(),
-    "robust": Ranking(fusion=1 / 4, dna_fusion=1 / 4, covariance_fusion=1 / 4, fusion_scale="robust"),
+    "robust": Ranking(fusion=1 / 4, dna_fusion=1 / 4, covariance_fusion=1 / 4, partial_covariance_fusion=1 / 4,
+                      fusion_scale="robust"),
 }
 
 

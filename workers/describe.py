@@ -72,6 +72,7 @@ def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
             bof=None if global_features is None else global_features.histogram,
             shape_dna=None if global_features is None else global_features.shape_dna,
             covariance=None if global_features is None else log_covariance_or_none(description.descriptors),
+            version_covariance=None if global_features is None else version_covariance(description),
         )
 
     try:
@@ -79,6 +80,17 @@ def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
     except LeaseLost:
         _discard_if_deleted(ctx, job, [descriptors_key, mesh_key, thumbnail_key])
         raise
+
+
+def version_covariance(description: ShapeDescription) -> np.ndarray | None:
+    """The log-covariance of the descriptors of the shape's partial version (`sparseshape.covariance`), which a
+    partial query is also compared with; an empty array for a shape without one (its preset learns from none, or
+    it could not be cut), so that `sparseshape reindex` does not take it for one described before the column."""
+    from sparseshape.covariance import log_covariance_or_none
+
+    versions = description.version_descriptors
+    vector = None if versions is None else log_covariance_or_none(versions)
+    return np.zeros(0, dtype=np.float32) if vector is None else vector
 
 
 def global_features_or_none(mesh: Mesh, description: ShapeDescription, params: Params) -> GlobalFeatures | None:

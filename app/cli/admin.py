@@ -166,7 +166,8 @@ def reindex(
     preset that fuses complete queries, also for shapes at the target stored without a bag-of-features, a
     Shape-DNA or a descriptor covariance (described before they existed, or open shapes described by an earlier
     version, which stored none for them): until then a complete query is ranked by eq. 9 alone, or fused without
-    the missing one.
+    the missing one. A missing covariance is first filled from the shape's stored descriptors, without a job; a
+    missing partial version's covariance needs the shape described again (its versions are not stored).
 
     Resumable: a rerun skips shapes already at the target and waits on jobs already queued. The workers
     describe with their own SPARSESHAPE_PRESET, which must be the target; the API serves only dictionaries of
@@ -187,7 +188,8 @@ def reindex(
             "the workers must run with the target preset[/]"
         )
     try:
-        target = _params(preset or settings.preset, settings.ksvd_max_iter).version
+        params = _params(preset or settings.preset, settings.ksvd_max_iter)
+        target = params.version
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--preset") from None
     statuses = [ShapeStatus.READY, ShapeStatus.QUEUED, ShapeStatus.PROCESSING]
@@ -195,12 +197,18 @@ def reindex(
         statuses.append(ShapeStatus.FAILED)
     stale = or_(Shape.params_version.is_(None), Shape.params_version != target)
     ranking = PRESET_RANKINGS[preset or settings.preset]
+    if ranking.covariance_fusion > 0:
+        filled = _fill_covariances(settings, writer, target)
+        if filled:
+            console.print(f"filled the descriptor covariance of {filled} shape(s) from their stored descriptors")
     if ranking.fuses(has_boundary=False):  # shapes stored without a global descriptor complete queries fuse with
         missing: ColumnElement[bool] = Dictionary.bof.is_(None)
         if ranking.dna_fusion > 0:
             missing = or_(missing, Dictionary.shape_dna.is_(None))
         if ranking.covariance_fusion > 0:
             missing = or_(missing, Dictionary.covariance.is_(None))
+        if ranking.partial_covariance_fusion > 0 and params.augment is not None:  # versions are not stored: describe
+            missing = or_(missing, Dictionary.version_covariance.is_(None))
         no_global = select(Dictionary.shape_id).where(Dictionary.params_version == target, missing)
         stale = or_(stale, Shape.id.in_(no_global))  # open ones too: any stored shape is a candidate
     with transaction(writer) as session:
@@ -221,6 +229,51 @@ def reindex(
     engine.dispose()
     if not ok:
         raise typer.Exit(1)
+
+
+def _fill_covariances(settings, writer, target: str, batch: int = 500) -> int:  # type: ignore[no-untyped-def]
+    """Give every ready shape at ``target`` stored without a descriptor covariance (described before it existed)
+    the covariance of its stored descriptors (`sparseshape.covariance`): what its describe job would store, in a
+    fraction of a millisecond instead of a second eigen solve and K-SVD. The shape's ``updated_at`` moves so that
+    the indexes re-read it. Shapes whose descriptors cannot be read are left to be re-described. Returns how many
+    were filled."""
+    from zipfile import BadZipFile
+
+    import numpy as np
+    from sqlalchemy import select, update
+
+    from app.store.blobs import BlobStore
+    from app.store.db import transaction
+    from app.store.models import Dictionary, Shape, ShapeStatus, utcnow
+    from sparseshape.covariance import log_covariance_or_none
+
+    blobs = BlobStore(settings.data_dir)
+    filled, after = 0, 0
+    while True:
+        with transaction(writer) as session:
+            rows = session.execute(
+                select(Dictionary.id, Shape.id.label("shape_id"), Shape.descriptors_key)
+                .join(Shape, Shape.id == Dictionary.shape_id)
+                .where(Dictionary.params_version == target, Dictionary.covariance.is_(None),
+                       Shape.params_version == target, Shape.status == ShapeStatus.READY,
+                       Shape.descriptors_key.is_not(None), Dictionary.id > after)
+                .order_by(Dictionary.id).limit(batch)
+            ).all()
+            if not rows:
+                return filled
+            for row in rows:
+                try:
+                    descriptors = blobs.get_arrays(row.descriptors_key)["descriptors"]
+                except (OSError, KeyError, ValueError, EOFError, BadZipFile):
+                    continue  # a blob gone or torn: re-described like any shape without a covariance
+                covariance = log_covariance_or_none(descriptors)
+                if covariance is None:
+                    continue
+                session.execute(update(Dictionary).where(Dictionary.id == row.id).values(
+                    covariance=np.ascontiguousarray(covariance, dtype=np.float32).tobytes()))
+                session.execute(update(Shape).where(Shape.id == row.shape_id).values(updated_at=utcnow()))
+                filled += 1
+            after = rows[-1].id
 
 
 def _active_job(session, shape_id: int) -> int | None:  # type: ignore[no-untyped-def]

@@ -515,9 +515,11 @@ def describe_upload(data: bytes, fmt: str, params: Any, limits: Any = None) -> D
         faces=np.asarray(mesh.faces),
         info=QueryInfo.of_description(query, simplified_from_vertices=budgeted.simplified_from_vertices),
         describe_s=time.perf_counter() - started,
-        bof=None if global_features is None else global_features.histogram,
+        # rounded as the index holds the candidates' (float16), so that a stored shape's mesh uploaded as a query
+        # ranks as its /similar does
+        bof=None if global_features is None else global_features.histogram.astype(np.float16).astype(np.float32),
         shape_dna=None if global_features is None else global_features.shape_dna,
-        covariance=None if global_features is None else _covariance_or_none(query.descriptors),
+        covariance=_covariance_or_none(query.descriptors) if _uses_covariance(params) else None,
     )
 
 
@@ -531,6 +533,16 @@ def _within_budget(mesh: Any, limits: Any, keep: str, params: Any) -> tuple[Any,
     rings = 1 if params is None else params.boundary_rings
     budgeted = apply_vertex_budget(mesh, budget, keep=keep, band_rings=rings)
     return budgeted, time.perf_counter() - started
+
+
+def _uses_covariance(params: Any) -> bool:
+    """Whether the preset's ranking fuses some query with the descriptor covariance (`sparseshape.covariance`)."""
+    from sparseshape.ranking import PRESET_RANKINGS
+
+    if params is None:
+        return False
+    ranking = PRESET_RANKINGS[params.preset]
+    return ranking.covariance_fusion > 0 or ranking.partial_covariance_fusion > 0
 
 
 def _query_global_features(mesh: Any, query: Any, params: Any) -> Any:

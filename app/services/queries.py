@@ -152,7 +152,7 @@ class DescribedQuery:
     preset's ranking fuses (`sparseshape.bof`); None otherwise
     shape_dna : ndarray of shape (30,), float32, or None -- its Shape-DNA, when ``bof`` is given
     covariance : ndarray, float32, or None -- the log-covariance of its descriptors (`sparseshape.covariance`), when
-    ``bof`` is given
+    the preset's ranking fuses some query with it
     """
 
     descriptors: np.ndarray

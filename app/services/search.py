@@ -24,8 +24,8 @@ from app.store.models import Shape, ShapeStatus
 from app.store.repositories import ShapeRepository
 from sparseshape import similarity
 from sparseshape.bof import l1_distances, shape_dna_distances
-from sparseshape.covariance import covariance_distances
-from sparseshape.ranking import PRESET_RANKINGS, fuse, without
+from sparseshape.covariance import covariance_distances, partial_distances
+from sparseshape.ranking import PRESET_RANKINGS, Ranking, fuse, without
 
 EXPIRED = "the query expired; search again"
 EXPLAIN_TOP = "top"  # search_upload's explain: the best match
@@ -149,7 +149,7 @@ def search_similar(
     own = snapshot.position(shape_id)  # its stored histogram, also when another label leaves it out
     query_bof = snapshot.bof[own] if complete and own is not None else None
     query_dna = snapshot.shape_dna[own] if complete and own is not None else None
-    query_covariance = snapshot.covariance[own] if complete and own is not None else None
+    query_covariance = snapshot.covariance[own] if own is not None else None  # partial queries fuse it too
     return _rank(
         services, candidates, distances, 0.0, score_s, top_k, info, started, exclude_id=shape_id,
         query_bof=query_bof, query_dna=query_dna, query_covariance=query_covariance,
@@ -290,12 +290,13 @@ def _ranking_scores(
     distance, covariance_fusion)])`` over the candidates with a finite distance, each row standardised over them
     (``"fused"``; +inf elsewhere, as the scorer's non-candidates). Without a Shape-DNA or a covariance for the
     query or some candidate (stored before it existed), the others keep their proportions (`without`). The
-    reason, when the preset fuses but this query is ranked raw or without one of them."""
+    reason, when the preset fuses but this query is ranked raw or without one of them. A query with a boundary:
+    `_partial_scores`."""
     ranking = PRESET_RANKINGS[services.params.preset]
+    if query.boundary_vertices_excluded != 0:
+        return _partial_scores(ranking, candidates, distances, positions, query_covariance)
     if ranking.fusion == 0:
         return distances, "raw", None
-    if not ranking.fuses(has_boundary=query.boundary_vertices_excluded != 0):
-        return distances, "raw", "the query has a boundary (a partial query): eq. 9 alone"
     if query_bof is None or not np.isfinite(query_bof).all():
         return distances, "raw", "no bag-of-features for the query"
     scored = positions[np.isfinite(distances[positions])]
@@ -325,6 +326,40 @@ def _ranking_scores(
     scores[scored] = fuse(
         distances[scored], l1_distances(query_bof, histograms), ranking.fusion, also=also, scale=ranking.fusion_scale
     )
+    return scores, "fused", reason
+
+
+def _partial_scores(
+    ranking: Ranking,
+    candidates: IndexSnapshot,
+    distances: np.ndarray,
+    positions: np.ndarray,
+    query_covariance: np.ndarray | None,
+) -> tuple[np.ndarray, str, str | None]:
+    """A query with a boundary: eq. 9 (``"raw"``), or under a ranking with ``partial_covariance_fusion``
+    ``fuse(eq. 9, covariance distance, partial_covariance_fusion)``, the distance to the nearer of each candidate's
+    own covariance and its partial version's (`sparseshape.covariance.partial_distances`; its own alone for a
+    candidate stored before the version's covariance existed, which the reason then says)."""
+    if ranking.partial_covariance_fusion == 0:
+        return distances, "raw", "the query has a boundary (a partial query): eq. 9 alone"
+    if query_covariance is None or not np.isfinite(query_covariance).all():
+        return distances, "raw", "no descriptor covariance for the query (too few descriptors): eq. 9 alone"
+    scored = positions[np.isfinite(distances[positions])]
+    if scored.size == 0:
+        return distances, "raw", None
+    own = candidates.covariance[scored]
+    if not np.isfinite(own).all():
+        return distances, "raw", ("some candidates were stored without a descriptor covariance: run "
+                                  "`sparseshape reindex`")
+    versions = candidates.version_covariance[scored]
+    reason = None
+    if not np.isfinite(versions).all():
+        reason = ("some candidates have no partial version's covariance (stored before it existed, or too small to "
+                  "cut): compared by their own; `sparseshape reindex` adds it to the former")
+    scores = np.full(distances.shape, np.inf)
+    covariance = partial_distances(query_covariance, own, versions)
+    scores[scored] = fuse(distances[scored], covariance, ranking.partial_covariance_fusion,
+                          scale=ranking.fusion_scale)
     return scores, "fused", reason
 
 

@@ -32,11 +32,14 @@ class IndexSnapshot:
     dictionaries: np.ndarray  # (S, d, K) float32, C-contiguous
     labels: np.ndarray  # (S,) object (str or None)
     thumbnails: np.ndarray  # (S,) bool: a thumbnail blob exists
-    bof: np.ndarray  # (S, N_WORDS) float32: bag-of-features histograms (sparseshape.bof), NaN rows where none
+    # (S, N_WORDS) float16: bag-of-features histograms (sparseshape.bof, rounded as `stored_histogram`), NaN rows
+    # where none
+    bof: np.ndarray
     shape_dna: np.ndarray  # (S, N_SHAPE_DNA) float32: Shape-DNA (sparseshape.bof), NaN rows where none
     # (S, d (d + 1) / 2) float16 (the values `sparseshape.covariance` rounds to): the log-covariance of each shape's
-    # descriptors, NaN rows where none
+    # descriptors, NaN rows where none; and of its partial version's (Params.augment), NaN rows where none
     covariance: np.ndarray
+    version_covariance: np.ndarray
 
     @property
     def size(self) -> int:
@@ -63,6 +66,7 @@ class IndexSnapshot:
             self.bof[mask],
             self.shape_dna[mask],
             self.covariance[mask],
+            self.version_covariance[mask],
         )
 
     def position(self, shape_id: int) -> int | None:
@@ -76,8 +80,9 @@ def empty_snapshot(n_times: int = 10, n_atoms: int = 12) -> IndexSnapshot:
         np.zeros((0, n_times, n_atoms), dtype=np.float32),
         np.zeros(0, dtype=object),
         np.zeros(0, dtype=bool),
-        np.zeros((0, N_WORDS), dtype=np.float32),
+        np.zeros((0, N_WORDS), dtype=np.float16),
         np.zeros((0, N_SHAPE_DNA), dtype=np.float32),
+        np.zeros((0, covariance_length(n_times)), dtype=np.float16),
         np.zeros((0, covariance_length(n_times)), dtype=np.float16),
     )
 
@@ -147,6 +152,7 @@ class ShapeIndex:
         query = self._searchable(
             Shape.id, Shape.label, Shape.thumbnail_key, Dictionary.data, Dictionary.n_times,
             Dictionary.n_atoms, Dictionary.bof, Dictionary.shape_dna, Dictionary.covariance,
+            Dictionary.version_covariance,
         ).order_by(Shape.id)
         if self._watermark is not None and snap.size:
             query = query.where(Shape.updated_at >= self._watermark - timedelta(seconds=1))
@@ -171,9 +177,10 @@ class ShapeIndex:
         new_dicts = _dictionaries(fresh, snap.dictionaries.shape[1:])
         labels = _objects(_shared([r.label for r in fresh]))
         thumbnails = np.array([bool(r.thumbnail_key) for r in fresh], dtype=bool)
-        bofs = _vectors(fresh, "bof", N_WORDS)
+        bofs = _vectors(fresh, "bof", N_WORDS).astype(np.float16)
         dnas = _vectors(fresh, "shape_dna", N_SHAPE_DNA)
         covariances = _vectors(fresh, "covariance", snap.covariance.shape[1]).astype(np.float16)
+        versions = _vectors(fresh, "version_covariance", snap.covariance.shape[1]).astype(np.float16)
         added = ~np.isin(new_ids, snap.ids)
         if (keep | reread).all() and (snap.size == 0 or not added.any() or new_ids[added][0] > snap.ids[-1]):
             # the usual case: nothing gone and new shapes above every held id (they become ready in id order):
@@ -182,7 +189,8 @@ class ShapeIndex:
             columns = []
             for old, new in ((snap.ids, new_ids), (snap.dictionaries, new_dicts), (snap.labels, labels),
                              (snap.thumbnails, thumbnails), (snap.bof, bofs),
-                             (snap.shape_dna, dnas), (snap.covariance, covariances)):
+                             (snap.shape_dna, dnas), (snap.covariance, covariances),
+                             (snap.version_covariance, versions)):
                 if not old.size:  # the first load: no copy at all
                     columns.append(new)
                     continue
@@ -201,6 +209,7 @@ class ShapeIndex:
                 np.concatenate([snap.bof[keep], bofs])[order],
                 np.concatenate([snap.shape_dna[keep], dnas])[order],
                 np.concatenate([snap.covariance[keep], covariances])[order],
+                np.concatenate([snap.version_covariance[keep], versions])[order],
             )
         self._count, self._watermark = count, newest
 

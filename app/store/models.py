@@ -126,6 +126,9 @@ class Dictionary(Base):
     # float32 (n_times (n_times + 1) / 2,): the log-covariance of its descriptors (sparseshape.covariance), beside
     # them; NULL as ``bof`` is, and for shapes described before the column
     covariance: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
+    # float32, the same length: the log-covariance of its partial version's descriptors (Params.augment), which a
+    # partial query is also compared with; empty for a shape that has no version; NULL before the column
+    version_covariance: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
     created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
 
 

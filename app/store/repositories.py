@@ -115,10 +115,12 @@ class ShapeRepository:
     def put_dictionary(
         self, shape_id: int, params_version: str, dictionary: np.ndarray, training_error: float | None,
         bof: np.ndarray | None = None, shape_dna: np.ndarray | None = None, covariance: np.ndarray | None = None,
+        version_covariance: np.ndarray | None = None,
     ) -> None:
         """Replace the shape's dictionary for this params version (idempotent on re-run); ``bof``, ``shape_dna``
         and ``covariance`` are the shape's global descriptors (`sparseshape.bof`, `sparseshape.covariance`), None
-        when its preset does not fuse."""
+        when its preset does not fuse; ``version_covariance`` its partial version's covariance (an empty array:
+        the shape has no version)."""
         array = np.ascontiguousarray(dictionary, dtype=np.float32)
         self.session.execute(
             delete(Dictionary).where(
@@ -136,6 +138,7 @@ class ShapeRepository:
                 bof=_float32_bytes(bof),
                 shape_dna=_float32_bytes(shape_dna),
                 covariance=_float32_bytes(covariance),
+                version_covariance=_float32_bytes(version_covariance),
             )
         )
         self.session.flush()

@@ -38,7 +38,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from sparseshape import bof, calibration
-from sparseshape.covariance import covariance_distances, log_covariance
+from sparseshape.covariance import covariance_distances, log_covariance, log_covariance_or_none
 from sparseshape.evaluation import baselines, measures, metrics
 from sparseshape.evaluation.cache import StageKeys, code_digest, dictionary_key
 from sparseshape.evaluation.intervals import RESAMPLES
@@ -245,9 +245,7 @@ def run_evaluation(
         db_covariance = np.stack([log_covariance(r["descriptors"]) for _, r in database])
         sweep_plan = _SweepPlan(sweep_sparsities, sweep_atoms, sweep_classes, sweep_max_iter)
         swept = _sweep_stacks(run, database, stack, sweep_plan, seed) if sweep else None
-        # a partial query's covariance row only where a ranking fuses partial queries with it (scope "all")
-        fuses_covariance = ranking.covariance_fusion > 0 and ranking.fuses(has_boundary=True)
-        scoring = _scoring(params, stack, swept, ranking.trim, db_covariance if fuses_covariance else None)
+        scoring = _scoring(params, stack, swept, ranking.trim, *_partial_covariances(ranking, database, db_covariance))
         complete = library = None
         if "complete" in plan.kinds or ranking.calibration != "none" or ranking.expansion > 0:
             with run.timed("complete"):
@@ -310,8 +308,31 @@ def _describe_database(run: _Run, shapes: list[_Shape]) -> list[Described]:
     return database
 
 
+def _partial_covariances(
+    ranking: Ranking, database: list[Described], covariances: np.ndarray
+) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """What a partial query's covariance row is measured against (`Scoring`): nothing where the ranking does not
+    fuse partial queries with it; the shapes' own covariances under ``scope="all"``; their own and their partial
+    versions' under ``partial_covariance_fusion`` (`sparseshape.covariance.partial_distances`)."""
+    if ranking.partial_covariance_fusion > 0:
+        versions = np.full(covariances.shape, np.nan, dtype=np.float32)
+        for i, (_, r) in enumerate(database):
+            vector = None if r["version_descriptors"] is None else log_covariance_or_none(r["version_descriptors"])
+            if vector is not None:
+                versions[i] = vector
+        return covariances, versions
+    if ranking.scope == "all" and ranking.covariance_fusion > 0:
+        return covariances, None
+    return None, None
+
+
 def _scoring(
-    params: Params, stack: np.ndarray, swept: _Sweep | None, trim: float, covariances: np.ndarray | None = None
+    params: Params,
+    stack: np.ndarray,
+    swept: _Sweep | None,
+    trim: float,
+    covariances: np.ndarray | None = None,
+    version_covariances: np.ndarray | None = None,
 ) -> Scoring:
     """What every query is scored against: the run's dictionaries, and each sweep setting's."""
     stacks = {"ours": stack}
@@ -320,7 +341,8 @@ def _scoring(
         for n_atoms, t in swept.settings:
             name = _sweep_name(n_atoms, t)
             stacks[name], sparsity[name] = swept.stacks[name], t
-    return Scoring(stacks=stacks, sparsity=sparsity, coding=params.coding, trim=trim, covariances=covariances)
+    return Scoring(stacks=stacks, sparsity=sparsity, coding=params.coding, trim=trim, covariances=covariances,
+                   version_covariances=version_covariances)
 
 
 def _partial_queries(
@@ -360,10 +382,14 @@ def _partial_queries(
             if run.ranking.calibrates(has_boundary=True):
                 assert calibrator is not None
                 ours = calibrator(ours, i)
-            if run.ranking.fuses(has_boundary=True):  # scope "all": as for complete queries
-                covariance = level["distances"].get(COVARIANCE)
+            covariance = level["distances"].get(COVARIANCE)
+            if run.ranking.scope == "all" and run.ranking.fuses(has_boundary=True):  # as for complete queries
                 also = _global_rows(run.ranking, dna, covariance)
                 ours = fuse(ours, bof, run.ranking.fusion, exclude=i, also=also, scale=run.ranking.fusion_scale)
+            elif run.ranking.partial_covariance_fusion > 0:  # the covariance alone, to the nearer version
+                assert covariance is not None
+                weight = run.ranking.partial_covariance_fusion
+                ours = fuse(ours, covariance, weight, exclude=i, scale=run.ranking.fusion_scale)
             if run.ranking.expansion > 0:
                 assert library is not None
                 ours = expanded(ours, library, run.ranking.expansion, run.ranking.expansion_weight, exclude=i)
@@ -429,7 +455,8 @@ def _shipped_bof(database: list[Described], ranking: Ranking) -> np.ndarray | No
     if not ranking.fuses(has_boundary=False):
         return None
     vocabulary = bof.load_vocabulary()
-    return np.stack([bof.bag_of_features(r["hks"], vocabulary) for _, r in database])
+    # rounded to float16, as the service's index holds them (a /similar query's own histogram comes from there too)
+    return np.stack([bof.bag_of_features(r["hks"], vocabulary) for _, r in database]).astype(np.float16)
 
 
 def _complete_ranking(

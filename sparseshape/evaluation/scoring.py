@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sparseshape.covariance import covariance_distances, log_covariance
+from sparseshape.covariance import covariance_distances, log_covariance, partial_distances
 from sparseshape.ranking import trimmed_mean
 from sparseshape.similarity import distance, reconstruction_errors, score_many
 
@@ -26,7 +26,9 @@ class Scoring:
     ``trim < 1`` (`sparseshape.ranking.Ranking.trim`) scores partial queries by the trimmed mean of their
     descriptors' errors; complete shapes are always scored by the plain mean. With ``covariances`` (the database
     shapes' `sparseshape.covariance.log_covariance`, one row each), a query also gets its row of covariance
-    distances, ``"covariance"`` (a global descriptor a ranking may fuse, `sparseshape.ranking.Ranking`).
+    distances, ``"covariance"`` (a global descriptor a ranking may fuse, `sparseshape.ranking.Ranking`); with
+    ``version_covariances`` too (their partial versions', NaN rows where none), to the nearer of the two
+    (`sparseshape.covariance.partial_distances`).
     """
 
     stacks: dict[str, np.ndarray]  # name -> (n_shapes, n_times, n_atoms) float32
@@ -34,6 +36,7 @@ class Scoring:
     coding: str
     trim: float = 1.0
     covariances: np.ndarray | None = None
+    version_covariances: np.ndarray | None = None
 
     def partial_rows(self, descriptors: np.ndarray) -> dict[str, np.ndarray]:
         """One partial query's distance row to every stack (and to the covariances, when given)."""
@@ -42,7 +45,11 @@ class Scoring:
             for name, stack in self.stacks.items()
         }
         if self.covariances is not None:
-            rows[COVARIANCE] = covariance_distances(log_covariance(descriptors), self.covariances)
+            query = log_covariance(descriptors)
+            if self.version_covariances is None:
+                rows[COVARIANCE] = covariance_distances(query, self.covariances)
+            else:
+                rows[COVARIANCE] = partial_distances(query, self.covariances, self.version_covariances)
         return rows
 
 

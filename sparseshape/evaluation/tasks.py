@@ -61,14 +61,15 @@ def database_task(path: str, sha256: str, params: Params, keys: StageKeys, cache
         problem = enough_descriptors(len(described["descriptors"]), params)
         if problem:
             return {"error": problem}
-        training = described["descriptors"]
+        training, version_rows = described["descriptors"], None
         if params.augment is not None:
             file = cache_file(cache, "version-descriptors", entry_key(keys.versions, sha256))
             versions = load(file)
             if versions is None:
                 versions = {"descriptors": version_descriptors(mesh(), params, keys.version_draw)}
                 save(file, versions)
-            training = training_descriptors(training, versions["descriptors"], params)
+            version_rows = versions["descriptors"]
+            training = training_descriptors(training, version_rows, params)
         learned = _learned(training, params, keys.dictionaries, cache, sha256)
         features = load(cache_file(cache, "baselines", entry_key(keys.baselines, sha256)))
         if features is None:
@@ -83,6 +84,7 @@ def database_task(path: str, sha256: str, params: Params, keys: StageKeys, cache
         "ksvd_iterations": int(learned["ksvd_iterations"]),
         "hks": features["hks"],
         "dna": features["dna"],
+        "version_descriptors": version_rows,
         "seconds": float(described["seconds"]) + float(learned["seconds"]),
     }
 

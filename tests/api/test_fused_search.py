@@ -1,7 +1,8 @@
 """Complete queries are ranked by eq. 9 fused with the HKS bag-of-features, Shape-DNA and the covariance of the
-shape's descriptors; partial queries, and libraries with shapes stored before the histogram existed, by eq. 9
-alone; shapes stored before Shape-DNA or the covariance existed, by the fusion without it. Through real HTTP (a
-live uvicorn and a worker), on SQLite.
+shape's descriptors; partial queries by eq. 9 fused with the covariance alone (to the nearer of a candidate's own
+and its partial version's); libraries with shapes stored before the histogram existed, by eq. 9 alone; shapes
+stored before Shape-DNA or the covariance existed, by the fusion without it. Through real HTTP (a live uvicorn and
+a worker), on SQLite.
 
 The expected order is recomputed here from what the service stored: each shape's histogram, Shape-DNA and
 covariance (``dictionaries.bof``, ``dictionaries.shape_dna``, ``dictionaries.covariance``), the query's own (the
@@ -13,10 +14,11 @@ import time
 import numpy as np
 import sqlalchemy as sa
 
+from app.services.compute import describe_upload
 from app.store.models import utcnow
 from sparseshape import describe_query, load_mesh
 from sparseshape.bof import N_SHAPE_DNA, global_descriptors, l1_distances, shape_dna_distances
-from sparseshape.covariance import covariance_distances, covariance_length, log_covariance
+from sparseshape.covariance import covariance_distances, covariance_length, log_covariance, partial_distances
 from sparseshape.ranking import PRESET_RANKINGS, fuse
 from tests.conftest import SHAPE_CLASSES, mesh_bytes, procedural_mesh
 
@@ -59,6 +61,7 @@ def test_complete_queries_are_fused_and_partial_ones_raw(make_settings, live_ser
     assert all(covs[i] is not None and covs[i].shape == (covariance_length(params.n_times),) for i in ids)
     ranking = PRESET_RANKINGS["robust"]
     assert ranking.fusion > 0 and ranking.dna_fusion > 0 and ranking.covariance_fusion > 0
+    assert ranking.partial_covariance_fusion > 0
 
     query = mesh_bytes("torus", 2)
     body = _search_all(service, query, len(ids))
@@ -79,11 +82,19 @@ def test_complete_queries_are_fused_and_partial_ones_raw(make_settings, live_ser
     similar = service.client.get(f"/v1/shapes/{ids[0]}/similar", params={"top_k": 3}).json()
     assert similar["ranking"] == "fused"
 
-    partial = _search_all(service, _with_a_hole("sphere", 2), len(ids))
+    # a partial query: fused with the covariance alone, to the nearer of each candidate's own and its version's
+    holed = _with_a_hole("sphere", 2)
+    partial = _search_all(service, holed, len(ids))
     assert partial["query"]["boundary_vertices_excluded"] > 0
-    assert partial["ranking"] == "raw" and "boundary" in partial["ranking_reason"]
-    raw = [m["distance"] for m in partial["matches"]]
-    assert raw == sorted(raw)
+    assert partial["ranking"] == "fused" and partial["ranking_reason"] is None
+    versions = _stored(engine, "version_covariance")
+    assert all(versions[i] is not None and versions[i].shape == covs[i].shape for i in ids)  # each has a version
+    order = [m["shape_id"] for m in partial["matches"]]
+    distances = np.array([m["distance"] for m in partial["matches"]])
+    query_cov = describe_upload(holed, "off", params).covariance
+    cov = partial_distances(query_cov, np.stack([covs[i] for i in order]), np.stack([versions[i] for i in order]))
+    fused = fuse(distances, cov, ranking.partial_covariance_fusion, scale=ranking.fusion_scale)
+    assert order == np.array(order)[np.lexsort((order, fused))].tolist()
 
     # a shape stored before Shape-DNA: the complete query is fused without it (the rest a third each), and says
     # why; then one stored before the covariance too: eq. 9 and the histogram a half each, robust's first fusion
@@ -151,7 +162,7 @@ def test_shape_dna_and_the_covariance_decide_between_candidates_that_eq9_and_the
     covariances[:, 0] = [0.5, 0.5, 0.1]  # the query's is 0: candidate 2 is nearest
     candidates = IndexSnapshot(
         np.arange(1, n + 1), np.zeros((n, 10, 12), np.float32), np.array(["a"] * n, dtype=object),
-        np.zeros(n, bool), histograms, dnas, covariances,
+        np.zeros(n, bool), histograms, dnas, covariances, covariances.copy(),
     )
     distances = np.array([0.1, 0.1, 0.1])
     services = SimpleNamespace(params=SimpleNamespace(preset="robust"))
@@ -173,3 +184,44 @@ def test_shape_dna_and_the_covariance_decide_between_candidates_that_eq9_and_the
     assert ranking == "fused" and "Shape-DNA" in reason and int(np.argmin(scores)) == 2
     scores, _, reason = rank(query_covariance=None)  # neither: nothing tells them apart
     assert "Shape-DNA or a descriptor covariance" in reason and np.allclose(scores, scores[0])
+
+
+def test_a_partial_query_is_fused_with_the_nearer_of_each_candidates_own_and_version_covariance():
+    """The ranking step alone, for a query with a boundary: candidates equal in eq. 9 are told apart by the
+    covariance, each by the nearer of its own and its partial version's; a candidate without the version's is
+    compared by its own (and the reason says so); one without any covariance leaves the query raw."""
+    from types import SimpleNamespace
+
+    from app.services.queries import QueryInfo
+    from app.services.search import _ranking_scores
+    from app.store.index import IndexSnapshot
+
+    n, length = 3, covariance_length(10)
+    own = np.zeros((n, length), np.float16)
+    own[:, 0] = [0.9, 0.5, 0.3]  # the query's is 0: by their own, candidate 2 is nearest
+    versions = own.copy()
+    versions[0, 0] = 0.1  # candidate 0's version is nearer still
+    candidates = IndexSnapshot(
+        np.arange(1, n + 1), np.zeros((n, 10, 12), np.float32), np.array(["a"] * n, dtype=object),
+        np.zeros(n, bool), np.full((n, 64), 1 / 64, np.float16), np.ones((n, N_SHAPE_DNA), np.float32), own,
+        versions,
+    )
+    distances = np.array([0.1, 0.1, 0.1])
+    services = SimpleNamespace(params=SimpleNamespace(preset="robust"))
+    query = QueryInfo(vertices=10, faces=16, descriptors=10, boundary_vertices_excluded=4, components_removed=0,
+                      area=1.0)
+
+    def rank(query_covariance=np.zeros(length, np.float32)):
+        return _ranking_scores(services, candidates, distances, np.arange(n), query, None, None, query_covariance)
+
+    scores, ranking, reason = rank()
+    assert ranking == "fused" and reason is None and int(np.argmin(scores)) == 0
+    candidates.version_covariance[0] = np.nan  # stored before the version's covariance: by its own
+    scores, ranking, reason = rank()
+    assert ranking == "fused" and "partial version" in reason and int(np.argmin(scores)) == 2
+    scores, ranking, reason = rank(query_covariance=None)
+    assert ranking == "raw" and "covariance" in reason
+    candidates.covariance[1] = np.nan
+    scores, ranking, reason = rank()
+    assert ranking == "raw" and "reindex" in reason
+

@@ -10,6 +10,7 @@ from sparseshape.covariance import (
     covariance_length,
     log_covariance,
     log_covariance_or_none,
+    partial_distances,
 )
 from sparseshape.ranking import PRESET_RANKINGS, Ranking, without
 
@@ -72,3 +73,21 @@ def test_the_robust_preset_fuses_it_and_leaving_a_descriptor_out_keeps_the_propo
     assert Ranking(covariance_fusion=0.5).fuses(has_boundary=False)
     with pytest.raises(ValueError, match="covariance_fusion"):
         Ranking(fusion=0.5, dna_fusion=0.25, covariance_fusion=0.5)
+
+
+def test_a_partial_query_is_as_far_as_the_nearer_of_a_candidates_own_and_version_covariance():
+    own = np.stack([log_covariance(_descriptors(s)) for s in (4, 5)])
+    versions = np.stack([log_covariance(_descriptors(6)), np.full(own.shape[1], np.nan, np.float32)])
+    query = log_covariance(_descriptors(6)[:400])  # a part of candidate 0's version
+    d = partial_distances(query, own, versions)
+    assert d[0] == pytest.approx(covariance_distances(query, versions[:1])[0])  # its version is nearer
+    assert d[0] < covariance_distances(query, own[:1])[0]
+    assert d[1] == pytest.approx(covariance_distances(query, own[1:])[0])  # no version: its own
+
+
+def test_partial_covariance_fusion_fuses_partial_queries_and_not_under_scope_all():
+    ranking = Ranking(partial_covariance_fusion=0.25)
+    assert ranking.fuses(has_boundary=True) and not ranking.fuses(has_boundary=False)
+    assert PRESET_RANKINGS["robust"].partial_covariance_fusion == pytest.approx(0.25)
+    with pytest.raises(ValueError, match="scope"):
+        Ranking(partial_covariance_fusion=0.25, scope="all", fusion=0.5)

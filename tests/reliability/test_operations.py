@@ -149,21 +149,59 @@ def test_reindex_also_redescribes_shapes_stored_without_a_global_descriptor(make
     writer = session_factory(engine, write=True)
     blobs = BlobStore(settings.data_dir)
     histogram, dna, cov = np.full(64, 1 / 64), np.arange(1, 31, dtype=np.float32), np.zeros(55, np.float32)
-    stored = ((57, 0, None, None, None), (58, 0, histogram, dna, cov), (59, 12, None, None, None),
-              (60, 0, histogram, None, cov), (61, 0, histogram, dna, None))
+    stored = ((57, 0, None, None, None, None), (58, 0, histogram, dna, cov, cov), (59, 12, None, None, None, None),
+              (60, 0, histogram, None, cov, cov), (61, 0, histogram, dna, None, cov),
+              (64, 0, histogram, dna, cov, None), (65, 0, histogram, dna, cov, np.zeros(0)))
     with transaction(writer) as session:
-        for variant, boundary, bof, shape_dna, covariance in stored:
+        for variant, boundary, bof, shape_dna, covariance, version in stored:
             shape, job = _shape(
                 session, blobs, mesh_bytes("torus", variant), status="ready", params_version=target,
                 boundary_vertices_excluded=boundary,
             )
             session.execute(update(Job).where(Job.id == job.id).values(status="done"))
             ShapeRepository(session).put_dictionary(
-                shape.id, target, np.zeros((10, 12)), 0.0, bof=bof, shape_dna=shape_dna, covariance=covariance
+                shape.id, target, np.zeros((10, 12)), 0.0, bof=bof, shape_dna=shape_dna, covariance=covariance,
+                version_covariance=version,
             )
-    # every shape without a histogram, a Shape-DNA or a descriptor covariance, the open one (boundary 12) too: it
-    # is a candidate of complete queries like any other; the one with all three is current
-    assert "4 shape(s) to re-describe, 4 job(s) queued now" in _cli(settings, "reindex", "--no-wait").stdout
+    # every shape without a histogram, a Shape-DNA, a descriptor covariance or its version's, the open one
+    # (boundary 12) too: it is a candidate like any other; those with all four are current, and so is the one whose
+    # version's is empty (it has no partial version: describing it again would not give it one)
+    assert "5 shape(s) to re-describe, 5 job(s) queued now" in _cli(settings, "reindex", "--no-wait").stdout
+    engine.dispose()
+
+
+@pytest.mark.parametrize("backend", ["sqlite"])
+def test_reindex_fills_a_missing_covariance_from_the_stored_descriptors_without_a_job(make_settings, backend):
+    import numpy as np
+
+    from app.store.models import Dictionary
+    from sparseshape.covariance import log_covariance
+
+    settings = make_settings(backend)
+    target = settings.params().version
+    engine = make_engine(settings)
+    writer = session_factory(engine, write=True)
+    blobs = BlobStore(settings.data_dir)
+    descriptors = np.random.default_rng(0).normal(size=(200, 10)).astype(np.float32)
+    histogram, dna = np.full(64, 1 / 64), np.arange(1, 31, dtype=np.float32)
+    with transaction(writer) as session:
+        ids = []
+        for variant, key in ((62, blobs.put_arrays(descriptors=descriptors)), (63, "0" * 64)):  # 63: blob gone
+            shape, job = _shape(session, blobs, mesh_bytes("torus", variant), status="ready", params_version=target,
+                                descriptors_key=key)
+            session.execute(update(Job).where(Job.id == job.id).values(status="done"))
+            ShapeRepository(session).put_dictionary(shape.id, target, np.zeros((10, 12)), 0.0, bof=histogram,
+                                                    shape_dna=dna, version_covariance=np.zeros(55))
+            ids.append(shape.id)
+        before = session.get(Shape, ids[0]).updated_at
+    out = _cli(settings, "reindex", "--no-wait").stdout
+    # the one with its descriptors is filled (no job); the one whose blob is gone is re-described
+    assert "filled the descriptor covariance of 1 shape(s)" in out and "1 shape(s) to re-describe" in out, out
+    with Session(engine) as session:
+        stored = session.scalar(select(Dictionary.covariance).where(Dictionary.shape_id == ids[0]))
+        assert np.frombuffer(stored, dtype=np.float32).tolist() == log_covariance(descriptors).tolist()
+        assert session.get(Shape, ids[0]).updated_at > before  # so that the indexes re-read it
+        assert session.scalar(select(Dictionary.covariance).where(Dictionary.shape_id == ids[1])) is None
     engine.dispose()
 
 
