@@ -389,7 +389,9 @@ def _partial_queries(
             elif run.ranking.partial_covariance_fusion > 0:  # the covariance alone, to the nearer version
                 assert covariance is not None
                 weight = run.ranking.partial_covariance_fusion
-                ours = fuse(ours, covariance, weight, exclude=i, scale=run.ranking.fusion_scale)
+                # the source stays among the candidates the rows are scaled over, as in a service that holds it
+                # and a leave-one-out check that drops it from the ranking only (bench.service_parity, issue 13)
+                ours = fuse(ours, covariance, weight, scale=run.ranking.fusion_scale)
             if run.ranking.expansion > 0:
                 assert library is not None
                 ours = expanded(ours, library, run.ranking.expansion, run.ranking.expansion_weight, exclude=i)

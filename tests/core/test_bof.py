@@ -73,4 +73,6 @@ def test_l1_distances_are_nan_for_rows_without_a_histogram():
 def test_every_preset_has_a_ranking():
     assert set(PRESET_RANKINGS) == set(PRESETS)
     assert PRESET_RANKINGS["paper"].fusion == 0
-    assert PRESET_RANKINGS["robust"].fuses(has_boundary=False) and not PRESET_RANKINGS["robust"].fuses(True)
+    robust = PRESET_RANKINGS["robust"]
+    assert robust.fuses(has_boundary=False) and robust.scope == "complete"  # the histogram: complete queries only
+    assert robust.fuses(has_boundary=True) and robust.partial_covariance_fusion > 0  # partial: the covariance alone

@@ -22,7 +22,9 @@ FAST_ROBUST = replace(PRESETS["robust"], max_iter=10)
 def evaluated(tmp_path_factory):
     """A creature set and the JSON of its evaluation (every kind, strengths 1 and 2)."""
     root = tmp_path_factory.mktemp("parity")
-    make_creature_dataset(root / "creatures", per_class=2, subdivisions=2)
+    # three shapes a class: with two (six candidates) the median and MAD the fused rows are scaled by rest on so few
+    # values that float noise between the two paths flipped a near tie
+    make_creature_dataset(root / "creatures", per_class=3, subdivisions=2)
     report = engine.run_evaluation(root / "creatures", FAST_ROBUST, strengths=(1, 2), cache_dir=None, resamples=50)
     engine.save_json(report, root / "evaluation.json")
     return root / "creatures", root / "evaluation.json"
@@ -37,9 +39,9 @@ def test_the_service_ranks_the_evaluations_queries_as_the_evaluation_does(evalua
 
     printed = capsys.readouterr().out
     assert status == 0, printed
-    # 6 sources: cuts and holes at two strengths, and each complete shape
-    assert "0 of 30 queries differ" in printed
-    assert "| complete | 0 | 6 |" in printed
+    # 9 sources: cuts and holes at two strengths, and each complete shape
+    assert "0 of 45 queries differ" in printed
+    assert "| complete | 0 | 9 |" in printed
 
 
 def test_a_disagreement_is_reported_not_hidden():

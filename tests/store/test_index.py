@@ -144,12 +144,12 @@ def test_bag_of_features_rows_follow_their_shapes_and_are_nan_where_none(store):
         histogram = np.linspace(0, 1, 64, dtype=np.float32)
         ShapeRepository(session).put_dictionary(b, "v1", np.full((10, 12), 2, dtype=np.float32), 0.0, bof=histogram)
     snap = index.refresh()
-    assert snap.bof.shape == (2, 64) and snap.bof.dtype == np.float32
-    assert np.isnan(snap.bof[0]).all() and np.array_equal(snap.bof[1], histogram)
+    assert snap.bof.shape == (2, 64) and snap.bof.dtype == np.float16  # held as float16 (docs/performance.md)
+    assert np.isnan(snap.bof[0]).all() and np.array_equal(snap.bof[1], histogram.astype(np.float16))
     dogs = snap.select(label="dog")
-    assert dogs.ids.tolist() == [b] and np.array_equal(dogs.bof[0], histogram)
+    assert dogs.ids.tolist() == [b] and np.array_equal(dogs.bof[0], histogram.astype(np.float16))
     index.remove(a)
-    assert np.array_equal(index.snapshot().bof, histogram[None, :])
+    assert np.array_equal(index.snapshot().bof, histogram.astype(np.float16)[None, :])
 
 
 def test_shard_indexes_partition_the_library_by_id_and_follow_it_incrementally(store, settings):
