@@ -233,10 +233,10 @@ def reindex(
 
 def _fill_covariances(settings, writer, target: str, batch: int = 500) -> int:  # type: ignore[no-untyped-def]
     """Give every ready shape at ``target`` stored without a descriptor covariance (described before it existed)
-    the covariance of its stored descriptors (`sparseshape.covariance`): what its describe job would store, in a
-    fraction of a millisecond instead of a second eigen solve and K-SVD. The shape's ``updated_at`` moves so that
-    the indexes re-read it. Shapes whose descriptors cannot be read are left to be re-described. Returns how many
-    were filled."""
+    the covariance of its stored descriptors (`sparseshape.covariance`): what its describe job would store, in
+    about a millisecond (10,000 descriptors) instead of a describe job's eigen solves and K-SVD. The shape's
+    ``updated_at`` moves so that the indexes re-read it. Shapes whose descriptors cannot be read are left to be
+    re-described. Returns how many were filled."""
     from zipfile import BadZipFile
 
     import numpy as np

@@ -497,7 +497,7 @@ def describe_upload(data: bytes, fmt: str, params: Any, limits: Any = None) -> D
 
     from app.services.queries import DescribedQuery, QueryInfo
     from sparseshape import describe_query
-    from sparseshape.covariance import log_covariance_or_none as _covariance_or_none
+    from sparseshape.covariance import log_covariance_or_none
 
     started = time.perf_counter()
     keep = "pieces" if params is not None and params.uses_pieces else "largest"
@@ -519,7 +519,7 @@ def describe_upload(data: bytes, fmt: str, params: Any, limits: Any = None) -> D
         # ranks as its /similar does
         bof=None if global_features is None else global_features.histogram.astype(np.float16).astype(np.float32),
         shape_dna=None if global_features is None else global_features.shape_dna,
-        covariance=_covariance_or_none(query.descriptors) if _uses_covariance(params) else None,
+        covariance=log_covariance_or_none(query.descriptors) if _uses_covariance(params) else None,
     )
 
 

@@ -32,8 +32,8 @@ class IndexSnapshot:
     dictionaries: np.ndarray  # (S, d, K) float32, C-contiguous
     labels: np.ndarray  # (S,) object (str or None)
     thumbnails: np.ndarray  # (S,) bool: a thumbnail blob exists
-    # (S, N_WORDS) float16: bag-of-features histograms (sparseshape.bof, rounded as `stored_histogram`), NaN rows
-    # where none
+    # (S, N_WORDS) float16: bag-of-features histograms (sparseshape.bof; the evaluation rounds them the same way),
+    # NaN rows where none
     bof: np.ndarray
     shape_dna: np.ndarray  # (S, N_SHAPE_DNA) float32: Shape-DNA (sparseshape.bof), NaN rows where none
     # (S, d (d + 1) / 2) float16 (the values `sparseshape.covariance` rounds to): the log-covariance of each shape's
@@ -235,8 +235,7 @@ def _dictionaries(rows: Sequence[Any], shape: tuple[int, ...]) -> np.ndarray:
 
 def _vectors(rows: Sequence[Any], column: str, length: int) -> np.ndarray:
     """(len(rows), length) float32 from each row's ``column`` blob (a global descriptor, `sparseshape.bof` or
-    `sparseshape.covariance`); a
-    NaN row for a dictionary stored without one."""
+    `sparseshape.covariance`); a NaN row for a dictionary stored without one."""
     out = np.full((len(rows), length), np.nan, dtype=np.float32)
     for i, r in enumerate(rows):
         blob = getattr(r, column)
