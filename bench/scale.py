@@ -107,6 +107,7 @@ def index_bytes(dictionaries: np.ndarray, row_labels: list[str]) -> dict:
     from app.store.index import IndexSnapshot, _objects, _shared
     from sparseshape.bof import N_SHAPE_DNA, N_WORDS
     from sparseshape.covariance import covariance_length
+    from sparseshape.distribution import N_BINS
 
     S = dictionaries.shape[0]
     ids = np.arange(1, S + 1, dtype=np.int64)
@@ -114,14 +115,16 @@ def index_bytes(dictionaries: np.ndarray, row_labels: list[str]) -> dict:
     bof = np.full((S, N_WORDS), np.nan, dtype=np.float16)
     dna = np.full((S, N_SHAPE_DNA), np.nan, dtype=np.float32)
     covariance = np.full((S, covariance_length(dictionaries.shape[1])), np.nan, dtype=np.float16)
-    snapshot = IndexSnapshot(ids, dictionaries, labels, np.zeros(S, dtype=bool), bof, dna, covariance, covariance)
+    d2 = np.zeros((S, N_BINS), dtype=np.uint8)
+    snapshot = IndexSnapshot(ids, dictionaries, labels, np.zeros(S, dtype=bool), bof, dna, covariance, covariance, d2)
 
     def strings(column: np.ndarray) -> int:
         distinct = {id(v): v for v in column.tolist() if v is not None}
         return column.nbytes + sum(-(-sys.getsizeof(v) // 8) * 8 for v in distinct.values())
 
     parts = {name: int(getattr(snapshot, name).nbytes)
-             for name in ("ids", "dictionaries", "thumbnails", "bof", "shape_dna", "covariance", "version_covariance")}
+             for name in ("ids", "dictionaries", "thumbnails", "bof", "shape_dna", "covariance", "version_covariance",
+                          "d2")}
     parts["labels"] = strings(snapshot.labels)
     return {"index_bytes": sum(parts.values()), "index_bytes_by_column": parts}
 

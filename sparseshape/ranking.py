@@ -53,7 +53,10 @@ class Ranking:
     covariance_fusion : float in [0, 1 - fusion - dna_fusion]
         Weight of the log-Euclidean distance between the covariances of the two shapes' own descriptors
         (`sparseshape.covariance`) in the same fusion, ours weighing ``1 - fusion - dna_fusion -
-        covariance_fusion``.
+        covariance_fusion - d2_fusion``.
+    d2_fusion : float in [0, 1 - fusion - dna_fusion - covariance_fusion]
+        Weight of the L1 distance between the two shapes' D2 shape distributions (`sparseshape.distribution`, the
+        one extrinsic global descriptor) in the same fusion.
     partial_covariance_fusion : float in [0, 1]
         With ``scope="complete"``: a query *with* a boundary is fused too, with the covariance row alone at this
         weight, its distance to each candidate that to the nearer of the candidate's own covariance and its
@@ -98,6 +101,7 @@ class Ranking:
     fusion_scale: str = "std"
     covariance_fusion: float = 0.0
     partial_covariance_fusion: float = 0.0
+    d2_fusion: float = 0.0
 
     def __post_init__(self) -> None:
         if self.fusion_scale not in FUSION_SCALES:
@@ -117,6 +121,10 @@ class Ranking:
         if not 0 <= self.covariance_fusion <= 1 - self.fusion - self.dna_fusion + 1e-12:
             raise ValueError(
                 f"covariance_fusion must be in [0, 1 - fusion - dna_fusion]; got {self.covariance_fusion}"
+            )
+        if not 0 <= self.d2_fusion <= 1 - self.fusion - self.dna_fusion - self.covariance_fusion + 1e-12:
+            raise ValueError(
+                f"d2_fusion must be in [0, 1 - fusion - dna_fusion - covariance_fusion]; got {self.d2_fusion}"
             )
         if not 0 <= self.partial_covariance_fusion <= 1:
             raise ValueError(f"partial_covariance_fusion must be in [0, 1]; got {self.partial_covariance_fusion}")
@@ -138,7 +146,7 @@ class Ranking:
 
     def fuses(self, has_boundary: bool) -> bool:
         """Whether a query with (or without) a boundary is ranked by a fusion with the global descriptor."""
-        fused = self.fusion > 0 or self.dna_fusion > 0 or self.covariance_fusion > 0
+        fused = self.fusion > 0 or self.dna_fusion > 0 or self.covariance_fusion > 0 or self.d2_fusion > 0
         if has_boundary and self.partial_covariance_fusion > 0:
             return True
         return fused and (self.scope == "all" or not has_boundary)
@@ -299,16 +307,17 @@ def expanded(
 # rows are scaled"): complete FT +0.004 to +0.005 pooled on three draws of the library's versions
 PRESET_RANKINGS: dict[str, Ranking] = {
     "paper": Ranking(),
-    "robust": Ranking(fusion=1 / 4, dna_fusion=1 / 4, covariance_fusion=1 / 4, partial_covariance_fusion=1 / 4,
-                      fusion_scale="robust"),
+    "robust": Ranking(fusion=1 / 5, dna_fusion=1 / 5, covariance_fusion=1 / 5, d2_fusion=1 / 5,
+                      partial_covariance_fusion=1 / 4, fusion_scale="robust"),
 }
 
 
-def without(ranking: Ranking, shape_dna: bool = False, covariance: bool = False) -> Ranking:
-    """``ranking`` for candidates stored before Shape-DNA or the covariance was (``True``: leave it out): what is
-    left keeps its proportions (from a quarter each, without the covariance a third each, which is the fusion the
-    `robust` preset ranked by before it; without both, eq. 9 and the bag-of-features a half each)."""
-    dropped = (ranking.dna_fusion if shape_dna else 0.0) + (ranking.covariance_fusion if covariance else 0.0)
+def without(ranking: Ranking, shape_dna: bool = False, covariance: bool = False, d2: bool = False) -> Ranking:
+    """``ranking`` for candidates stored before Shape-DNA, the covariance or the D2 distribution was (``True``: leave
+    it out): what is left keeps its proportions (from a fifth each, without D2 a quarter each, which is the fusion
+    the `robust` preset ranked by before it; without the covariance too a third each, as before that)."""
+    dropped = ((ranking.dna_fusion if shape_dna else 0.0) + (ranking.covariance_fusion if covariance else 0.0)
+               + (ranking.d2_fusion if d2 else 0.0))
     if dropped == 0:
         return ranking
     rest = 1 - dropped
@@ -317,4 +326,5 @@ def without(ranking: Ranking, shape_dna: bool = False, covariance: bool = False)
         fusion=ranking.fusion / rest,
         dna_fusion=0.0 if shape_dna else ranking.dna_fusion / rest,
         covariance_fusion=0.0 if covariance else ranking.covariance_fusion / rest,
+        d2_fusion=0.0 if d2 else ranking.d2_fusion / rest,
     )

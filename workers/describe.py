@@ -27,6 +27,7 @@ def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
     from sparseshape import describe, load_mesh
     from sparseshape.budget import apply_vertex_budget
     from sparseshape.covariance import log_covariance_or_none
+    from sparseshape.distribution import d2_or_none
 
     with Session(ctx.engine) as session:
         shape = session.get(Shape, job.shape_id) if job.shape_id is not None else None
@@ -48,6 +49,9 @@ def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
     started = time.perf_counter()
     global_features = global_features_or_none(mesh, description, params)
     bof_s = time.perf_counter() - started
+    started = time.perf_counter()
+    d2 = d2_or_none(mesh.vertices, mesh.faces) if uses_d2(params) else None
+    d2_s = time.perf_counter() - started
 
     descriptors_key = ctx.blobs.put_arrays(
         descriptors=np.asarray(description.descriptors, dtype=np.float32),
@@ -62,6 +66,8 @@ def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
     results = _results(description, descriptors_key, mesh_key, thumbnail_key, budgeted.simplified_from_vertices)
     if global_features is not None:
         results.timings["bof"] = round(bof_s, 4)
+    if d2 is not None:
+        results.timings["d2"] = round(d2_s, 4)
     if budgeted.simplified:
         results.timings["simplify"] = round(simplify_s, 4)
 
@@ -73,6 +79,7 @@ def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
             shape_dna=None if global_features is None else global_features.shape_dna,
             covariance=None if global_features is None else log_covariance_or_none(description.descriptors),
             version_covariance=None if global_features is None else version_covariance(description),
+            d2=d2,
         )
 
     try:
@@ -80,6 +87,14 @@ def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
     except LeaseLost:
         _discard_if_deleted(ctx, job, [descriptors_key, mesh_key, thumbnail_key])
         raise
+
+
+def uses_d2(params: Params) -> bool:
+    """Whether the preset's ranking fuses complete queries with the D2 distribution (`sparseshape.distribution`);
+    a stored shape with a boundary gets one too, as it gets the other global descriptors."""
+    from sparseshape.ranking import PRESET_RANKINGS
+
+    return PRESET_RANKINGS[params.preset].d2_fusion > 0
 
 
 def version_covariance(description: ShapeDescription) -> np.ndarray | None:

@@ -164,10 +164,11 @@ def reindex(
 ) -> None:
     """Queue describe jobs for shapes whose params_version differs from the target, and wait for them. Under a
     preset that fuses complete queries, also for shapes at the target stored without a bag-of-features, a
-    Shape-DNA or a descriptor covariance (described before they existed, or open shapes described by an earlier
-    version, which stored none for them): until then a complete query is ranked by eq. 9 alone, or fused without
-    the missing one. A missing covariance is first filled from the shape's stored descriptors, without a job; a
-    missing partial version's covariance needs the shape described again (its versions are not stored).
+    Shape-DNA, a descriptor covariance or a D2 distribution (described before they existed, or open shapes
+    described by an earlier version, which stored none for them): until then a complete query is ranked by eq. 9
+    alone, or fused without the missing one. A missing covariance is first filled from the shape's stored
+    descriptors and a missing D2 from its stored mesh, without a job; a missing partial version's covariance needs
+    the shape described again (its versions are not stored).
 
     Resumable: a rerun skips shapes already at the target and waits on jobs already queued. The workers
     describe with their own SPARSESHAPE_PRESET, which must be the target; the API serves only dictionaries of
@@ -201,12 +202,18 @@ def reindex(
         filled = _fill_covariances(settings, writer, target)
         if filled:
             console.print(f"filled the descriptor covariance of {filled} shape(s) from their stored descriptors")
+    if ranking.d2_fusion > 0:
+        filled = _fill_d2(settings, writer, target)
+        if filled:
+            console.print(f"filled the D2 distribution of {filled} shape(s) from their stored meshes")
     if ranking.fuses(has_boundary=False):  # shapes stored without a global descriptor complete queries fuse with
         missing: ColumnElement[bool] = Dictionary.bof.is_(None)
         if ranking.dna_fusion > 0:
             missing = or_(missing, Dictionary.shape_dna.is_(None))
         if ranking.covariance_fusion > 0:
             missing = or_(missing, Dictionary.covariance.is_(None))
+        if ranking.d2_fusion > 0:
+            missing = or_(missing, Dictionary.d2.is_(None))
         if ranking.partial_covariance_fusion > 0 and params.augment is not None:  # versions are not stored: describe
             missing = or_(missing, Dictionary.version_covariance.is_(None))
         no_global = select(Dictionary.shape_id).where(Dictionary.params_version == target, missing)
@@ -231,46 +238,71 @@ def reindex(
         raise typer.Exit(1)
 
 
-def _fill_covariances(settings, writer, target: str, batch: int = 500) -> int:  # type: ignore[no-untyped-def]
+def _fill_covariances(settings, writer, target: str) -> int:  # type: ignore[no-untyped-def]
     """Give every ready shape at ``target`` stored without a descriptor covariance (described before it existed)
     the covariance of its stored descriptors (`sparseshape.covariance`): what its describe job would store, in
-    about a millisecond (10,000 descriptors) instead of a describe job's eigen solves and K-SVD. The shape's
-    ``updated_at`` moves so that the indexes re-read it. Shapes whose descriptors cannot be read are left to be
-    re-described. Returns how many were filled."""
+    about a millisecond (10,000 descriptors) instead of a describe job's eigen solves and K-SVD. Returns how many
+    were filled (`_fill_from_blobs`)."""
+    import numpy as np
+
+    from app.store.models import Dictionary, Shape
+    from sparseshape.covariance import log_covariance_or_none
+
+    def covariance(arrays) -> bytes | None:  # type: ignore[no-untyped-def]
+        vector = log_covariance_or_none(arrays["descriptors"])
+        return None if vector is None else np.ascontiguousarray(vector, dtype=np.float32).tobytes()
+
+    return _fill_from_blobs(settings, writer, target, Dictionary.covariance, Shape.descriptors_key, covariance)
+
+
+def _fill_d2(settings, writer, target: str) -> int:  # type: ignore[no-untyped-def]
+    """Give every ready shape at ``target`` stored without a D2 distribution (described before it existed) the D2
+    histogram of its stored mesh (`sparseshape.distribution`, the mesh its describe job described): a few
+    milliseconds a shape, no job. Returns how many were filled (`_fill_from_blobs`)."""
+    from app.store.models import Dictionary, Shape
+    from sparseshape.distribution import d2_or_none
+
+    def d2(arrays) -> bytes | None:  # type: ignore[no-untyped-def]
+        histogram = d2_or_none(arrays["vertices"], arrays["faces"])
+        return None if histogram is None else histogram.tobytes()
+
+    return _fill_from_blobs(settings, writer, target, Dictionary.d2, Shape.mesh_key, d2)
+
+
+def _fill_from_blobs(settings, writer, target: str, column, blob_key, compute, batch: int = 500) -> int:  # type: ignore[no-untyped-def]
+    """Fill the dictionaries' ``column`` where it is NULL, for ready shapes at ``target``, with ``compute`` of the
+    arrays in the shape's ``blob_key`` blob (None: leave it). The shape's ``updated_at`` moves so that the indexes
+    re-read it. Shapes whose blob cannot be read are left to be re-described. Returns how many were filled."""
     from zipfile import BadZipFile
 
-    import numpy as np
     from sqlalchemy import select, update
 
     from app.store.blobs import BlobStore
     from app.store.db import transaction
     from app.store.models import Dictionary, Shape, ShapeStatus, utcnow
-    from sparseshape.covariance import log_covariance_or_none
 
     blobs = BlobStore(settings.data_dir)
     filled, after = 0, 0
     while True:
         with transaction(writer) as session:
             rows = session.execute(
-                select(Dictionary.id, Shape.id.label("shape_id"), Shape.descriptors_key)
+                select(Dictionary.id, Shape.id.label("shape_id"), blob_key.label("blob_key"))
                 .join(Shape, Shape.id == Dictionary.shape_id)
-                .where(Dictionary.params_version == target, Dictionary.covariance.is_(None),
+                .where(Dictionary.params_version == target, column.is_(None),
                        Shape.params_version == target, Shape.status == ShapeStatus.READY,
-                       Shape.descriptors_key.is_not(None), Dictionary.id > after)
+                       blob_key.is_not(None), Dictionary.id > after)
                 .order_by(Dictionary.id).limit(batch)
             ).all()
             if not rows:
                 return filled
             for row in rows:
                 try:
-                    descriptors = blobs.get_arrays(row.descriptors_key)["descriptors"]
+                    value = compute(blobs.get_arrays(row.blob_key))
                 except (OSError, KeyError, ValueError, EOFError, BadZipFile):
-                    continue  # a blob gone or torn: re-described like any shape without a covariance
-                covariance = log_covariance_or_none(descriptors)
-                if covariance is None:
+                    continue  # a blob gone or torn: re-described like any shape without the column
+                if value is None:
                     continue
-                session.execute(update(Dictionary).where(Dictionary.id == row.id).values(
-                    covariance=np.ascontiguousarray(covariance, dtype=np.float32).tobytes()))
+                session.execute(update(Dictionary).where(Dictionary.id == row.id).values({column.key: value}))
                 session.execute(update(Shape).where(Shape.id == row.shape_id).values(updated_at=utcnow()))
                 filled += 1
             after = rows[-1].id

@@ -520,6 +520,7 @@ def describe_upload(data: bytes, fmt: str, params: Any, limits: Any = None) -> D
         bof=None if global_features is None else global_features.histogram.astype(np.float16).astype(np.float32),
         shape_dna=None if global_features is None else global_features.shape_dna,
         covariance=log_covariance_or_none(query.descriptors) if _uses_covariance(params) else None,
+        d2=_query_d2(mesh, query, params),
     )
 
 
@@ -543,6 +544,20 @@ def _uses_covariance(params: Any) -> bool:
         return False
     ranking = PRESET_RANKINGS[params.preset]
     return ranking.covariance_fusion > 0 or ranking.partial_covariance_fusion > 0
+
+
+def _query_d2(mesh: Any, query: Any, params: Any) -> Any:
+    """The query's D2 histogram (`sparseshape.distribution`) when its preset fuses complete queries with it and it
+    has no boundary, else None (timed as ``query.timings["d2"]``)."""
+    from sparseshape.distribution import d2_or_none
+    from sparseshape.ranking import PRESET_RANKINGS
+
+    if params is None or query.boundary_vertices_excluded or PRESET_RANKINGS[params.preset].d2_fusion == 0:
+        return None
+    started = time.perf_counter()
+    histogram = d2_or_none(mesh.vertices, mesh.faces)
+    query.timings["d2"] = time.perf_counter() - started
+    return histogram
 
 
 def _query_global_features(mesh: Any, query: Any, params: Any) -> Any:

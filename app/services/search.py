@@ -25,6 +25,7 @@ from app.store.repositories import ShapeRepository
 from sparseshape import similarity
 from sparseshape.bof import l1_distances, shape_dna_distances
 from sparseshape.covariance import covariance_distances, partial_distances
+from sparseshape.distribution import d2_distances
 from sparseshape.ranking import PRESET_RANKINGS, Ranking, fuse, without
 
 EXPIRED = "the query expired; search again"
@@ -107,6 +108,7 @@ def search_upload(
     result = _rank(
         services, candidates, distances, described.describe_s, score_s, top_k, described.info, started,
         query_bof=described.bof, query_dna=described.shape_dna, query_covariance=described.covariance,
+        query_d2=described.d2,
     )
     if explain == EXPLAIN_TOP and result.matches:  # the best match is known only now
         best = result.matches[0].shape_id
@@ -150,9 +152,10 @@ def search_similar(
     query_bof = snapshot.bof[own] if complete and own is not None else None
     query_dna = snapshot.shape_dna[own] if complete and own is not None else None
     query_covariance = snapshot.covariance[own] if own is not None else None  # partial queries fuse it too
+    query_d2 = snapshot.d2[own] if complete and own is not None else None
     return _rank(
         services, candidates, distances, 0.0, score_s, top_k, info, started, exclude_id=shape_id,
-        query_bof=query_bof, query_dna=query_dna, query_covariance=query_covariance,
+        query_bof=query_bof, query_dna=query_dna, query_covariance=query_covariance, query_d2=query_d2,
     )
 
 
@@ -225,6 +228,7 @@ def _rank(
     query_bof: np.ndarray | None = None,
     query_dna: np.ndarray | None = None,
     query_covariance: np.ndarray | None = None,
+    query_d2: np.ndarray | None = None,
 ) -> SearchResult:
     # a shape deleted while the query was computed must not come back (positions only: no copy of the index)
     eligible = np.isin(candidates.ids, services.index.snapshot().ids)
@@ -232,7 +236,7 @@ def _rank(
         eligible &= candidates.ids != exclude_id
     positions = np.flatnonzero(eligible)
     scores, ranking, reason = _ranking_scores(
-        services, candidates, distances, positions, query, query_bof, query_dna, query_covariance
+        services, candidates, distances, positions, query, query_bof, query_dna, query_covariance, query_d2
     )
     order = positions[similarity.top_k(scores[positions], candidates.ids[positions], k)]
     if not np.isfinite(distances[order]).all():  # coarse-to-fine left too few candidates: shapes deleted meanwhile
@@ -284,12 +288,14 @@ def _ranking_scores(
     query_bof: np.ndarray | None,
     query_dna: np.ndarray | None = None,
     query_covariance: np.ndarray | None = None,
+    query_d2: np.ndarray | None = None,
 ) -> tuple[np.ndarray, str, str | None]:
     """What ``positions`` are ranked by: eq. 9 (``"raw"``), or for a complete query under a preset that fuses,
     ``fuse(eq. 9, L1 bag-of-features distance, fusion, also=[(Shape-DNA distance, dna_fusion), (covariance
-    distance, covariance_fusion)])`` over the candidates with a finite distance, each row standardised over them
-    (``"fused"``; +inf elsewhere, as the scorer's non-candidates). Without a Shape-DNA or a covariance for the
-    query or some candidate (stored before it existed), the others keep their proportions (`without`). The
+    distance, covariance_fusion), (D2 distance, d2_fusion)])`` over the candidates with a finite distance, each
+    row standardised over them (``"fused"``; +inf elsewhere, as the scorer's non-candidates). Without a Shape-DNA,
+    a covariance or a D2 histogram for the query or some candidate (stored before it existed), the others keep
+    their proportions (`without`). The
     reason, when the preset fuses but this query is ranked raw or without one of them. A query with a boundary:
     `_partial_scores`."""
     ranking = PRESET_RANKINGS[services.params.preset]
@@ -309,8 +315,11 @@ def _ranking_scores(
     covariances = candidates.covariance[scored]
     no_dna = ranking.dna_fusion > 0 and not _all_finite(query_dna, dnas)
     no_covariance = ranking.covariance_fusion > 0 and not _all_finite(query_covariance, covariances)
-    ranking = without(ranking, shape_dna=no_dna, covariance=no_covariance)
-    missing = [name for name, gone in (("Shape-DNA", no_dna), ("a descriptor covariance", no_covariance)) if gone]
+    d2s = candidates.d2[scored]
+    no_d2 = ranking.d2_fusion > 0 and (query_d2 is None or not query_d2.any() or not d2s.any(axis=1).all())
+    ranking = without(ranking, shape_dna=no_dna, covariance=no_covariance, d2=no_d2)
+    missing = [name for name, gone in (("Shape-DNA", no_dna), ("a descriptor covariance", no_covariance),
+                                       ("a D2 distribution", no_d2)) if gone]
     reason = None
     if missing:
         reason = (f"some shapes were stored without {' or '.join(missing)}: fused without it; run "
@@ -322,6 +331,9 @@ def _ranking_scores(
     if ranking.covariance_fusion > 0:
         assert query_covariance is not None
         also.append((covariance_distances(query_covariance, covariances), ranking.covariance_fusion))
+    if ranking.d2_fusion > 0:
+        assert query_d2 is not None
+        also.append((d2_distances(query_d2, d2s), ranking.d2_fusion))
     scores = np.full(distances.shape, np.inf)
     scores[scored] = fuse(
         distances[scored], l1_distances(query_bof, histograms), ranking.fusion, also=also, scale=ranking.fusion_scale

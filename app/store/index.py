@@ -21,6 +21,7 @@ from sqlalchemy.orm import Session
 from app.store.models import Dictionary, Shape, ShapeStatus
 from sparseshape.bof import N_SHAPE_DNA, N_WORDS
 from sparseshape.covariance import covariance_length
+from sparseshape.distribution import N_BINS
 
 
 @dataclass(frozen=True)
@@ -40,6 +41,7 @@ class IndexSnapshot:
     # descriptors, NaN rows where none; and of its partial version's (Params.augment), NaN rows where none
     covariance: np.ndarray
     version_covariance: np.ndarray
+    d2: np.ndarray  # (S, N_BINS) uint8: the D2 histogram of each shape (sparseshape.distribution), zero rows where none
 
     @property
     def size(self) -> int:
@@ -67,6 +69,7 @@ class IndexSnapshot:
             self.shape_dna[mask],
             self.covariance[mask],
             self.version_covariance[mask],
+            self.d2[mask],
         )
 
     def position(self, shape_id: int) -> int | None:
@@ -84,6 +87,7 @@ def empty_snapshot(n_times: int = 10, n_atoms: int = 12) -> IndexSnapshot:
         np.zeros((0, N_SHAPE_DNA), dtype=np.float32),
         np.zeros((0, covariance_length(n_times)), dtype=np.float16),
         np.zeros((0, covariance_length(n_times)), dtype=np.float16),
+        np.zeros((0, N_BINS), dtype=np.uint8),
     )
 
 
@@ -152,7 +156,7 @@ class ShapeIndex:
         query = self._searchable(
             Shape.id, Shape.label, Shape.thumbnail_key, Dictionary.data, Dictionary.n_times,
             Dictionary.n_atoms, Dictionary.bof, Dictionary.shape_dna, Dictionary.covariance,
-            Dictionary.version_covariance,
+            Dictionary.version_covariance, Dictionary.d2,
         ).order_by(Shape.id)
         if self._watermark is not None and snap.size:
             query = query.where(Shape.updated_at >= self._watermark - timedelta(seconds=1))
@@ -181,6 +185,7 @@ class ShapeIndex:
         dnas = _vectors(fresh, "shape_dna", N_SHAPE_DNA)
         covariances = _vectors(fresh, "covariance", snap.covariance.shape[1]).astype(np.float16)
         versions = _vectors(fresh, "version_covariance", snap.covariance.shape[1]).astype(np.float16)
+        d2s = _histograms(fresh)
         added = ~np.isin(new_ids, snap.ids)
         if (keep | reread).all() and (snap.size == 0 or not added.any() or new_ids[added][0] > snap.ids[-1]):
             # the usual case: nothing gone and new shapes above every held id (they become ready in id order):
@@ -190,7 +195,7 @@ class ShapeIndex:
             for old, new in ((snap.ids, new_ids), (snap.dictionaries, new_dicts), (snap.labels, labels),
                              (snap.thumbnails, thumbnails), (snap.bof, bofs),
                              (snap.shape_dna, dnas), (snap.covariance, covariances),
-                             (snap.version_covariance, versions)):
+                             (snap.version_covariance, versions), (snap.d2, d2s)):
                 if not old.size:  # the first load: no copy at all
                     columns.append(new)
                     continue
@@ -210,6 +215,7 @@ class ShapeIndex:
                 np.concatenate([snap.shape_dna[keep], dnas])[order],
                 np.concatenate([snap.covariance[keep], covariances])[order],
                 np.concatenate([snap.version_covariance[keep], versions])[order],
+                np.concatenate([snap.d2[keep], d2s])[order],
             )
         self._count, self._watermark = count, newest
 
@@ -241,6 +247,16 @@ def _vectors(rows: Sequence[Any], column: str, length: int) -> np.ndarray:
         blob = getattr(r, column)
         if blob is not None and len(blob) == 4 * length:
             out[i] = np.frombuffer(blob, dtype=np.float32)
+    return out
+
+
+def _histograms(rows: Sequence[Any]) -> np.ndarray:
+    """(len(rows), N_BINS) uint8 from each row's ``d2`` blob (`sparseshape.distribution`); a zero row (no counts)
+    for a dictionary stored without one."""
+    out = np.zeros((len(rows), N_BINS), dtype=np.uint8)
+    for i, r in enumerate(rows):
+        if r.d2 is not None and len(r.d2) == N_BINS:
+            out[i] = np.frombuffer(r.d2, dtype=np.uint8)
     return out
 
 

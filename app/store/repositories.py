@@ -115,12 +115,12 @@ class ShapeRepository:
     def put_dictionary(
         self, shape_id: int, params_version: str, dictionary: np.ndarray, training_error: float | None,
         bof: np.ndarray | None = None, shape_dna: np.ndarray | None = None, covariance: np.ndarray | None = None,
-        version_covariance: np.ndarray | None = None,
+        version_covariance: np.ndarray | None = None, d2: np.ndarray | None = None,
     ) -> None:
         """Replace the shape's dictionary for this params version (idempotent on re-run); ``bof``, ``shape_dna``
         and ``covariance`` are the shape's global descriptors (`sparseshape.bof`, `sparseshape.covariance`), None
         when its preset does not fuse; ``version_covariance`` its partial version's covariance (an empty array:
-        the shape has no version)."""
+        the shape has no version); ``d2`` its D2 histogram (`sparseshape.distribution`, uint8)."""
         array = np.ascontiguousarray(dictionary, dtype=np.float32)
         self.session.execute(
             delete(Dictionary).where(
@@ -139,6 +139,7 @@ class ShapeRepository:
                 shape_dna=_float32_bytes(shape_dna),
                 covariance=_float32_bytes(covariance),
                 version_covariance=_float32_bytes(version_covariance),
+                d2=None if d2 is None else np.ascontiguousarray(d2, dtype=np.uint8).tobytes(),
             )
         )
         self.session.flush()

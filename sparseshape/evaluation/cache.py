@@ -12,6 +12,7 @@ descriptors          the above (queries) or the mesh sha256 (database); `descrip
 baselines            the above; ``Params.laplacian``; source of ``BASELINE_CODE``
 versions             mesh sha256; the descriptors' key; ``Params.augment``; source of ``VERSION_CODE``
 dictionaries         mesh sha256; the full ``Params.version``; source of ``DICTIONARY_CODE``
+distributions        mesh sha256; source of ``DISTRIBUTION_CODE`` (the D2 histogram has no parameter)
 ===================  ==============================================================================================
 
 Every Params field is in exactly one of ``DESCRIPTOR_FIELDS``, ``DICTIONARY_FIELDS`` and ``LABEL_FIELDS``
@@ -86,12 +87,13 @@ DESCRIPTOR_CODE = (
 )
 BASELINE_CODE = (*_SPECTRUM_MODULES, "bof.py", "evaluation/baselines.py", "evaluation/tasks.py")
 VERSION_CODE = (*DESCRIPTOR_CODE, *_CUT_MODULES, "budget.py")
+DISTRIBUTION_CODE = ("errors.py", "mesh.py", "distribution.py", "evaluation/distributions.py")
 DICTIONARY_CODE = (*VERSION_CODE, "sparse.py", "_kernels.py")
 # Everything above: the core digest printed in a report's Software line.
 CODE_MODULES = tuple(
     dict.fromkeys(
         (*CUT_CODE, *DESCRIPTOR_CODE, *BASELINE_CODE, *DICTIONARY_CODE, "similarity.py", "ranking.py",
-         "covariance.py", "evaluation/scoring.py")
+         "covariance.py", "evaluation/scoring.py", *DISTRIBUTION_CODE)
     )
 )
 
@@ -144,11 +146,13 @@ class StageKeys:
     cuts: str
     versions: str
     version_draw: int = 0  # which draw of the partial versions the database learns from (`partial_versions`)
+    distributions: str = ""
 
     @classmethod
     def of(cls, params: Params, version_draw: int = 0) -> StageKeys:
         return cls(descriptor_key(params), baseline_key(params), dictionary_key(params, version_draw),
-                   code_digest(CUT_CODE), version_key(params, version_draw), version_draw)
+                   code_digest(CUT_CODE), version_key(params, version_draw), version_draw,
+                   "g-" + code_digest(DISTRIBUTION_CODE)[:12])
 
 
 def cut_key(

@@ -39,8 +39,10 @@ from threadpoolctl import threadpool_limits
 
 from sparseshape import bof, calibration
 from sparseshape.covariance import covariance_distances, log_covariance, log_covariance_or_none
+from sparseshape.distribution import d2_distances
 from sparseshape.evaluation import baselines, measures, metrics
 from sparseshape.evaluation.cache import StageKeys, code_digest, dictionary_key
+from sparseshape.evaluation.distributions import d2_task
 from sparseshape.evaluation.intervals import RESAMPLES
 from sparseshape.evaluation.measures import DEFAULT_KINDS, KINDS, MODES, PARTIAL, query_id
 from sparseshape.evaluation.report import METHODS, EvaluationReport
@@ -253,7 +255,8 @@ def run_evaluation(
         calibrator = _calibrator(run, stack, complete, [s.sha256 for s, _ in database])
         if complete is not None:
             library = _complete_ranking(
-                run, complete, db_dna, _shipped_bof(database, ranking), calibrator, db_covariance
+                run, complete, db_dna, _shipped_bof(database, ranking), calibrator, db_covariance,
+                _distributions(run, database),
             )
         records = _partial_queries(
             run, database, plan, scoring, vocabulary, (db_bof, db_dna), swept, calibrator, library
@@ -468,10 +471,12 @@ def _complete_ranking(
     shipped_bof: np.ndarray | None = None,
     calibrator: Calibrator | None = None,
     covariances: np.ndarray | None = None,
+    distributions: np.ndarray | None = None,
 ) -> np.ndarray:
     """How each database shape, as a complete query, ranks the others under ``run.ranking`` before any query
     expansion: row i, lower is nearer; the diagonal means nothing. ``covariances``: the shapes'
-    `sparseshape.covariance.log_covariance` rows, which a ranking with ``covariance_fusion`` fuses."""
+    `sparseshape.covariance.log_covariance` rows, which a ranking with ``covariance_fusion`` fuses;
+    ``distributions`` their D2 histograms (`_distributions`), which one with ``d2_fusion`` fuses."""
     ours = symmetrised(complete) if run.ranking.symmetric else complete
     if run.ranking.calibrates(has_boundary=False):
         assert calibrator is not None
@@ -479,28 +484,49 @@ def _complete_ranking(
     if shipped_bof is not None:
         dna = baselines.shape_dna_distances(db_dna, db_dna)
         fused_with = baselines.l1_distances(shipped_bof, shipped_bof)
-        between = None
+        between = d2 = None
         if covariances is not None and run.ranking.covariance_fusion > 0:
             between = np.stack([covariance_distances(c, covariances) for c in covariances])
+        if distributions is not None:
+            d2 = np.stack([d2_distances(h, distributions) for h in distributions])
         ours = np.stack([
             fuse(row, fused_with[i], run.ranking.fusion, i, scale=run.ranking.fusion_scale,
-                 also=_global_rows(run.ranking, dna[i], None if between is None else between[i]))
+                 also=_global_rows(run.ranking, dna[i], None if between is None else between[i],
+                                   None if d2 is None else d2[i]))
             for i, row in enumerate(ours)
         ])
     return ours
 
 
 def _global_rows(
-    ranking: Ranking, dna: np.ndarray, covariance: np.ndarray | None
+    ranking: Ranking, dna: np.ndarray, covariance: np.ndarray | None, d2: np.ndarray | None = None
 ) -> list[tuple[np.ndarray, float]]:
-    """The Shape-DNA and covariance rows a query's eq. 9 row is fused with beside the bag-of-features (`fuse`'s
-    ``also``), each with its weight, where the ranking gives it one."""
+    """The Shape-DNA, covariance and D2 rows a query's eq. 9 row is fused with beside the bag-of-features
+    (`fuse`'s ``also``), each with its weight, where the ranking gives it one."""
     rows = [(dna, ranking.dna_fusion)] if ranking.dna_fusion > 0 else []
     if ranking.covariance_fusion > 0:
         if covariance is None:
             raise ValueError("covariance_fusion needs the covariance distances of the query")
         rows.append((covariance, ranking.covariance_fusion))
+    if ranking.d2_fusion > 0:
+        if d2 is None:
+            raise ValueError("d2_fusion needs the D2 distances of the query")
+        rows.append((d2, ranking.d2_fusion))
     return rows
+
+
+def _distributions(run: _Run, database: list[Described]) -> np.ndarray | None:
+    """The database shapes' D2 histograms (`sparseshape.distribution`) where the ranking fuses complete queries
+    with them, else None. A shape without one (no area) would leave a NaN row; the evaluation's shapes all have
+    one, so it raises instead of ranking on a partial fusion."""
+    if run.ranking.d2_fusion == 0:
+        return None
+    tasks = [(str(s.path), s.sha256, run.keys.distributions, run.cache) for s, _ in database]
+    histograms = run.map(d2_task, tasks, "D2 distributions")
+    missing = [s.file for (s, _), h in zip(database, histograms, strict=True) if h is None]
+    if missing:
+        raise ValueError(f"no D2 distribution for {missing[:5]}")
+    return np.stack(histograms)
 
 
 def _complete_queries(

@@ -19,6 +19,7 @@ from app.store.models import utcnow
 from sparseshape import describe_query, load_mesh
 from sparseshape.bof import N_SHAPE_DNA, global_descriptors, l1_distances, shape_dna_distances
 from sparseshape.covariance import covariance_distances, covariance_length, log_covariance, partial_distances
+from sparseshape.distribution import N_BINS, d2_distances, d2_histogram
 from sparseshape.ranking import PRESET_RANKINGS, fuse
 from tests.conftest import SHAPE_CLASSES, mesh_bytes, procedural_mesh
 
@@ -31,10 +32,10 @@ def _with_a_hole(kind: str, variant: int) -> bytes:
     return exported.encode() if isinstance(exported, str) else exported
 
 
-def _stored(engine: sa.Engine, column: str) -> dict[int, np.ndarray | None]:
+def _stored(engine: sa.Engine, column: str, dtype: type = np.float32) -> dict[int, np.ndarray | None]:
     with engine.connect() as connection:
         rows = connection.execute(sa.text(f"SELECT shape_id, {column} AS v FROM dictionaries")).all()
-    return {int(r.shape_id): None if r.v is None else np.frombuffer(r.v, dtype=np.float32) for r in rows}
+    return {int(r.shape_id): None if r.v is None else np.frombuffer(r.v, dtype=dtype) for r in rows}
 
 
 def test_complete_queries_are_fused_and_partial_ones_raw(make_settings, live_service):
@@ -59,8 +60,10 @@ def test_complete_queries_are_fused_and_partial_ones_raw(make_settings, live_ser
     assert all(dnas[i] is not None and dnas[i].shape == (N_SHAPE_DNA,) for i in ids)
     params = settings.params()
     assert all(covs[i] is not None and covs[i].shape == (covariance_length(params.n_times),) for i in ids)
+    d2s = _stored(engine, "d2", np.uint8)
+    assert all(d2s[i] is not None and d2s[i].shape == (N_BINS,) for i in ids)
     ranking = PRESET_RANKINGS["robust"]
-    assert ranking.fusion > 0 and ranking.dna_fusion > 0 and ranking.covariance_fusion > 0
+    assert ranking.fusion > 0 and ranking.dna_fusion > 0 and ranking.covariance_fusion > 0 and ranking.d2_fusion > 0
     assert ranking.partial_covariance_fusion > 0
 
     query = mesh_bytes("torus", 2)
@@ -68,12 +71,15 @@ def test_complete_queries_are_fused_and_partial_ones_raw(make_settings, live_ser
     assert body["ranking"] == "fused" and body["ranking_reason"] is None
     order = [m["shape_id"] for m in body["matches"]]
     distances = np.array([m["distance"] for m in body["matches"]])
-    own = global_descriptors(load_mesh(query, "off"))
-    own_cov = log_covariance(describe_query(load_mesh(query, "off"), params).descriptors)
+    query_mesh = load_mesh(query, "off")
+    own = global_descriptors(query_mesh)
+    own_cov = log_covariance(describe_query(query_mesh, params).descriptors)
+    own_d2 = d2_histogram(query_mesh.vertices, query_mesh.faces)
     bof = l1_distances(own.histogram, np.stack([stored[i] for i in order]))
     dna = shape_dna_distances(own.shape_dna, np.stack([dnas[i] for i in order]))[0]
     cov = covariance_distances(own_cov, np.stack([covs[i] for i in order]))
-    also = [(dna, ranking.dna_fusion), (cov, ranking.covariance_fusion)]
+    d2 = d2_distances(own_d2, np.stack([d2s[i] for i in order]))
+    also = [(dna, ranking.dna_fusion), (cov, ranking.covariance_fusion), (d2, ranking.d2_fusion)]
     fused = fuse(distances, bof, ranking.fusion, also=also, scale=ranking.fusion_scale)
     expected = np.array(order)[np.lexsort((order, fused))]
     assert order == expected.tolist()
@@ -96,17 +102,18 @@ def test_complete_queries_are_fused_and_partial_ones_raw(make_settings, live_ser
     fused = fuse(distances, cov, ranking.partial_covariance_fusion, scale=ranking.fusion_scale)
     assert order == np.array(order)[np.lexsort((order, fused))].tolist()
 
-    # a shape stored before Shape-DNA: the complete query is fused without it (the rest a third each), and says
-    # why; then one stored before the covariance too: eq. 9 and the histogram a half each, robust's first fusion
-    for column, shape_id, expected_weights in (("shape_dna", ids[2], (1 / 3, 0, 1 / 3)),
-                                               ("covariance", ids[3], (0.5, 0, 0))):
+    # a shape stored before Shape-DNA: the complete query is fused without it (the rest a quarter each), and says
+    # why; then one stored before the covariance too (a third each), then before D2 too: eq. 9 and the histogram
+    # a half each, robust's first fusion
+    for column, shape_id, expected_weights, wanted in (("shape_dna", ids[2], (0.25, 0.25, 0.25), "Shape-DNA"),
+                                                       ("covariance", ids[3], (1 / 3, 0, 1 / 3), "covariance"),
+                                                       ("d2", ids[4], (0.5, 0, 0), "D2")):
         with engine.begin() as connection:
             connection.execute(sa.text(f"UPDATE dictionaries SET {column} = NULL WHERE shape_id = :id"),
                                {"id": shape_id})
             touch = sa.text("UPDATE shapes SET updated_at = :now WHERE id = :id")  # so that the index re-reads it
             connection.execute(touch, {"id": shape_id, "now": utcnow()})
         deadline = time.monotonic() + 10
-        wanted = "covariance" if column == "covariance" else "Shape-DNA"
         while wanted not in ((body := _search_all(service, query, len(ids)))["ranking_reason"] or ""):
             assert time.monotonic() < deadline, "the index did not pick up the change"
             time.sleep(0.2)
@@ -114,10 +121,12 @@ def test_complete_queries_are_fused_and_partial_ones_raw(make_settings, live_ser
         order = [m["shape_id"] for m in body["matches"]]
         distances = np.array([m["distance"] for m in body["matches"]])
         bof = l1_distances(own.histogram, np.stack([stored[i] for i in order]))
-        bof_weight, _, cov_weight = expected_weights
+        bof_weight, cov_weight, d2_weight = expected_weights
         also = []
         if cov_weight:
-            also = [(covariance_distances(own_cov, np.stack([covs[i] for i in order])), cov_weight)]
+            also.append((covariance_distances(own_cov, np.stack([covs[i] for i in order])), cov_weight))
+        if d2_weight:
+            also.append((d2_distances(own_d2, np.stack([d2s[i] for i in order])), d2_weight))
         fused = fuse(distances, bof, bof_weight, also=also, scale=ranking.fusion_scale)
         assert order == np.array(order)[np.lexsort((order, fused))].tolist()
 
@@ -162,7 +171,7 @@ def test_shape_dna_and_the_covariance_decide_between_candidates_that_eq9_and_the
     covariances[:, 0] = [0.5, 0.5, 0.1]  # the query's is 0: candidate 2 is nearest
     candidates = IndexSnapshot(
         np.arange(1, n + 1), np.zeros((n, 10, 12), np.float32), np.array(["a"] * n, dtype=object),
-        np.zeros(n, bool), histograms, dnas, covariances, covariances.copy(),
+        np.zeros(n, bool), histograms, dnas, covariances, covariances.copy(), np.full((n, N_BINS), 7, np.uint8),
     )
     distances = np.array([0.1, 0.1, 0.1])
     services = SimpleNamespace(params=SimpleNamespace(preset="robust"))
@@ -172,7 +181,7 @@ def test_shape_dna_and_the_covariance_decide_between_candidates_that_eq9_and_the
 
     def rank(query_covariance=own_cov):
         return _ranking_scores(services, candidates, distances, np.arange(n), query, histograms[0], weyl,
-                               query_covariance)
+                               query_covariance, candidates.d2[0])
 
     scores, ranking, reason = rank()
     assert ranking == "fused" and reason is None
@@ -184,6 +193,9 @@ def test_shape_dna_and_the_covariance_decide_between_candidates_that_eq9_and_the
     assert ranking == "fused" and "Shape-DNA" in reason and int(np.argmin(scores)) == 2
     scores, _, reason = rank(query_covariance=None)  # neither: nothing tells them apart
     assert "Shape-DNA or a descriptor covariance" in reason and np.allclose(scores, scores[0])
+    candidates.d2[2] = 0  # candidate 2 stored before D2: fused without it, and said so
+    _, ranking, reason = rank()
+    assert ranking == "fused" and "D2" in reason
 
 
 def test_a_partial_query_is_fused_with_the_nearer_of_each_candidates_own_and_version_covariance():
@@ -204,7 +216,7 @@ def test_a_partial_query_is_fused_with_the_nearer_of_each_candidates_own_and_ver
     candidates = IndexSnapshot(
         np.arange(1, n + 1), np.zeros((n, 10, 12), np.float32), np.array(["a"] * n, dtype=object),
         np.zeros(n, bool), np.full((n, 64), 1 / 64, np.float16), np.ones((n, N_SHAPE_DNA), np.float32), own,
-        versions,
+        versions, np.full((n, N_BINS), 7, np.uint8),
     )
     distances = np.array([0.1, 0.1, 0.1])
     services = SimpleNamespace(params=SimpleNamespace(preset="robust"))

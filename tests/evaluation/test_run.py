@@ -152,6 +152,28 @@ def test_augmented_dictionaries_and_query_expansion_re_rank_the_same_queries(rep
     np.testing.assert_array_equal(cached["dictionary"], described.dictionary)
 
 
+def test_complete_queries_fused_with_d2_alone_rank_as_its_distances_and_describe_nothing_again(report, dataset, cache):
+    from sparseshape.distribution import d2_distances, d2_histogram
+
+    stages = ("descriptors", "dictionaries", "distributions")
+    before = {stage: len(list(cache.rglob(f"{stage}/*.npz"))) for stage in stages}
+    run = dict(kinds=("complete",), cache_dir=cache, resamples=100, ranking=Ranking(d2_fusion=1.0))
+    alone = engine.run_evaluation(dataset, FAST, **run)
+    after = {stage: len(list(cache.rglob(f"{stage}/*.npz"))) for stage in stages}
+    assert after == {**before, "distributions": before["distributions"] + 9}  # one histogram a shape, nothing else
+    meshes = sorted((dataset / "meshes").iterdir())
+    files = [q["file"] for q in alone.queries]
+    histograms = {f.name: d2_histogram(load_mesh(f).vertices, load_mesh(f).faces) for f in meshes}
+    labels = {q["file"]: q["class"] for q in alone.queries}
+    for q in alone.queries:  # ours is D2 alone (weight 1): its first same-class rank is the D2 distances' one
+        distances = d2_distances(histograms[q["file"]], np.stack([histograms[f] for f in files]))
+        order = [files[i] for i in np.lexsort((np.arange(len(files)), distances)) if files[i] != q["file"]]
+        assert q["rank"]["ours"] == 1 + [labels[f] for f in order].index(q["class"])
+    again = engine.run_evaluation(dataset, FAST, **run)
+    assert len(list(cache.rglob("distributions/*.npz"))) == after["distributions"]  # read back, not redrawn
+    assert [q["rank"] for q in again.queries] == [q["rank"] for q in alone.queries]
+
+
 def test_another_draw_of_versions_re_learns_dictionaries_only(dataset, cache):
     params = replace(FAST, augment="holes:1")
     run = dict(kinds=("holes",), strengths=(1,), cache_dir=cache, resamples=100)

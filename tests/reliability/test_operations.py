@@ -161,7 +161,7 @@ def test_reindex_also_redescribes_shapes_stored_without_a_global_descriptor(make
             session.execute(update(Job).where(Job.id == job.id).values(status="done"))
             ShapeRepository(session).put_dictionary(
                 shape.id, target, np.zeros((10, 12)), 0.0, bof=bof, shape_dna=shape_dna, covariance=covariance,
-                version_covariance=version,
+                version_covariance=version, d2=np.full(32, 9, np.uint8),
             )
     # every shape without a histogram, a Shape-DNA, a descriptor covariance or its version's, the open one
     # (boundary 12) too: it is a candidate like any other; those with all four are current, and so is the one whose
@@ -191,7 +191,8 @@ def test_reindex_fills_a_missing_covariance_from_the_stored_descriptors_without_
                                 descriptors_key=key)
             session.execute(update(Job).where(Job.id == job.id).values(status="done"))
             ShapeRepository(session).put_dictionary(shape.id, target, np.zeros((10, 12)), 0.0, bof=histogram,
-                                                    shape_dna=dna, version_covariance=np.zeros(55))
+                                                    shape_dna=dna, version_covariance=np.zeros(55),
+                                                    d2=np.full(32, 9, np.uint8))
             ids.append(shape.id)
         before = session.get(Shape, ids[0]).updated_at
     out = _cli(settings, "reindex", "--no-wait").stdout
@@ -202,6 +203,43 @@ def test_reindex_fills_a_missing_covariance_from_the_stored_descriptors_without_
         assert np.frombuffer(stored, dtype=np.float32).tolist() == log_covariance(descriptors).tolist()
         assert session.get(Shape, ids[0]).updated_at > before  # so that the indexes re-read it
         assert session.scalar(select(Dictionary.covariance).where(Dictionary.shape_id == ids[1])) is None
+    engine.dispose()
+
+
+@pytest.mark.parametrize("backend", ["sqlite"])
+def test_reindex_fills_a_missing_d2_distribution_from_the_stored_mesh_without_a_job(make_settings, backend):
+    import numpy as np
+
+    from app.store.models import Dictionary
+    from sparseshape import load_mesh
+    from sparseshape.distribution import d2_histogram
+
+    settings = make_settings(backend)
+    target = settings.params().version
+    engine = make_engine(settings)
+    writer = session_factory(engine, write=True)
+    blobs = BlobStore(settings.data_dir)
+    mesh = load_mesh(mesh_bytes("torus", 66), "off")
+    mesh_key = blobs.put_arrays(vertices=mesh.vertices.astype(np.float32), faces=mesh.faces.astype(np.int32))
+    histogram, dna, cov = np.full(64, 1 / 64), np.arange(1, 31, dtype=np.float32), np.zeros(55, np.float32)
+    with transaction(writer) as session:
+        ids = []
+        for variant, key in ((66, mesh_key), (67, "0" * 64)):  # 67: its mesh blob is gone
+            shape, job = _shape(session, blobs, mesh_bytes("torus", variant), status="ready", params_version=target,
+                                mesh_key=key)
+            session.execute(update(Job).where(Job.id == job.id).values(status="done"))
+            ShapeRepository(session).put_dictionary(shape.id, target, np.zeros((10, 12)), 0.0, bof=histogram,
+                                                    shape_dna=dna, covariance=cov, version_covariance=cov)
+            ids.append(shape.id)
+        before = session.get(Shape, ids[0]).updated_at
+    out = _cli(settings, "reindex", "--no-wait").stdout
+    assert "filled the D2 distribution of 1 shape(s)" in out and "1 shape(s) to re-describe" in out, out
+    with Session(engine) as session:
+        stored = session.scalar(select(Dictionary.d2).where(Dictionary.shape_id == ids[0]))
+        expected = d2_histogram(mesh.vertices.astype(np.float32), mesh.faces)
+        assert np.frombuffer(stored, dtype=np.uint8).tolist() == expected.tolist()
+        assert session.get(Shape, ids[0]).updated_at > before  # so that the indexes re-read it
+        assert session.scalar(select(Dictionary.d2).where(Dictionary.shape_id == ids[1])) is None
     engine.dispose()
 
 
