@@ -257,8 +257,8 @@ def _fill_covariances(settings, writer, target: str) -> int:  # type: ignore[no-
 
 def _fill_d2(settings, writer, target: str) -> int:  # type: ignore[no-untyped-def]
     """Give every ready shape at ``target`` stored without a D2 distribution (described before it existed) the D2
-    histogram of its stored mesh (`sparseshape.distribution`, the mesh its describe job described): a few
-    milliseconds a shape, no job. Returns how many were filled (`_fill_from_blobs`)."""
+    histogram of its stored mesh (`sparseshape.distribution`, the mesh its describe job described, held as
+    float32): about 40 ms a shape at 10,000 vertices, no job. Returns how many were filled (`_fill_from_blobs`)."""
     from app.store.models import Dictionary, Shape
     from sparseshape.distribution import d2_or_none
 
