@@ -27,17 +27,19 @@ SEED = 0
 def d2_histogram(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """The D2 histogram of a triangle mesh: (N_BINS,) uint8, its largest bin 255.
 
-    Raises ValueError for a mesh with no area, or whose sampled points all coincide.
+    Raises ValueError for a mesh with no area (or one too large to measure in float64), or whose sampled points
+    all coincide.
     """
     V = np.asarray(vertices, dtype=np.float64)
     F = np.asarray(faces, dtype=np.int64)
     if V.ndim != 2 or V.shape[1] != 3 or F.ndim != 2 or F.shape[1] != 3 or len(F) == 0:
         raise ValueError(f"a triangle mesh is needed: vertices (V, 3), faces (F, 3); got {V.shape} and {F.shape}")
     corners = V[F]
-    areas = np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1) / 2
-    total = float(areas.sum())
+    with np.errstate(over="ignore", invalid="ignore"):  # an absurd scale overflows: refused just below
+        areas = np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1) / 2
+        total = float(areas.sum())
     if not np.isfinite(total) or total <= 0:
-        raise ValueError("the mesh has no area")
+        raise ValueError("the mesh has no area, or one too large to measure")
     rng = np.random.default_rng(SEED)
     chosen = rng.choice(len(F), N_POINTS, p=areas / total)
     u, v = rng.random(N_POINTS), rng.random(N_POINTS)
@@ -45,8 +47,11 @@ def d2_histogram(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     u[outside], v[outside] = 1 - u[outside], 1 - v[outside]
     a, b, c = corners[chosen, 0], corners[chosen, 1], corners[chosen, 2]
     points = a + u[:, None] * (b - a) + v[:, None] * (c - a)
-    distances = pdist(points)
-    mean = float(distances.mean())
+    with np.errstate(over="ignore", invalid="ignore"):
+        distances = pdist(points)
+        mean = float(distances.mean())
+    if not np.isfinite(mean):
+        raise ValueError("the mesh is too large to measure its distances")
     if not mean > 0:
         raise ValueError("the sampled points all coincide")
     counts, _ = np.histogram(np.minimum(distances / mean, np.nextafter(RANGE, 0)), bins=N_BINS, range=(0, RANGE))

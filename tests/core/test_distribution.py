@@ -51,6 +51,9 @@ def test_a_mesh_with_no_area_has_none_and_a_missing_row_gives_nan():
     with pytest.raises(ValueError, match="no area"):
         d2_histogram(flat, np.array([[0, 1, 2]]))
     assert d2_or_none(flat, np.array([[0, 1, 2]])) is None
+    huge = _sphere(2)
+    with pytest.raises(ValueError, match="too large"):  # its areas overflow float64: refused, not a NaN histogram
+        d2_histogram(huge.vertices * 1e160, huge.faces)
     with pytest.raises(ValueError, match="triangle mesh"):
         d2_histogram(flat, np.zeros((0, 3), dtype=np.int64))
     query = _d2(_sphere(2))
