@@ -113,7 +113,7 @@ def index_bytes(dictionaries: np.ndarray, row_labels: list[str]) -> dict:
     ids = np.arange(1, S + 1, dtype=np.int64)
     labels = _objects(_shared([(label + " ")[:-1] for label in row_labels]))  # a new str per row read
     bof = np.full((S, N_WORDS), np.nan, dtype=np.float16)
-    dna = np.full((S, N_SHAPE_DNA), np.nan, dtype=np.float32)
+    dna = np.full((S, N_SHAPE_DNA), np.nan, dtype=np.float16)
     covariance = np.full((S, covariance_length(dictionaries.shape[1])), np.nan, dtype=np.float16)
     d2 = np.zeros((S, N_BINS), dtype=np.uint8)
     snapshot = IndexSnapshot(ids, dictionaries, labels, np.zeros(S, dtype=bool), bof, dna, covariance, covariance, d2)

@@ -518,7 +518,7 @@ def describe_upload(data: bytes, fmt: str, params: Any, limits: Any = None) -> D
         # rounded as the index holds the candidates' (float16), so that a stored shape's mesh uploaded as a query
         # ranks as its /similar does
         bof=None if global_features is None else global_features.histogram.astype(np.float16).astype(np.float32),
-        shape_dna=None if global_features is None else global_features.shape_dna,
+        shape_dna=None if global_features is None else global_features.shape_dna.astype(np.float16).astype(np.float32),
         covariance=log_covariance_or_none(query.descriptors) if _uses_covariance(params) else None,
         d2=_query_d2(mesh, query, params),
     )
@@ -547,15 +547,18 @@ def _uses_covariance(params: Any) -> bool:
 
 
 def _query_d2(mesh: Any, query: Any, params: Any) -> Any:
-    """The query's D2 histogram (`sparseshape.distribution`) when its preset fuses complete queries with it and it
-    has no boundary, else None (timed as ``query.timings["d2"]``)."""
+    """The D2 histogram (`sparseshape.distribution`) of the query's largest piece, as stored shapes keep theirs
+    and as its bag-of-features is taken, when its preset fuses complete queries with it and it has no boundary;
+    else None (timed as ``query.timings["d2"]``)."""
     from sparseshape.distribution import d2_or_none
+    from sparseshape.pieces import split_pieces
     from sparseshape.ranking import PRESET_RANKINGS
 
     if params is None or query.boundary_vertices_excluded or PRESET_RANKINGS[params.preset].d2_fusion == 0:
         return None
     started = time.perf_counter()
-    histogram = d2_or_none(mesh.vertices, mesh.faces)
+    largest = split_pieces(mesh)[0].mesh
+    histogram = d2_or_none(largest.vertices, largest.faces)
     query.timings["d2"] = time.perf_counter() - started
     return histogram
 

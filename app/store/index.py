@@ -36,7 +36,9 @@ class IndexSnapshot:
     # (S, N_WORDS) float16: bag-of-features histograms (sparseshape.bof; the evaluation rounds them the same way),
     # NaN rows where none
     bof: np.ndarray
-    shape_dna: np.ndarray  # (S, N_SHAPE_DNA) float32: Shape-DNA (sparseshape.bof), NaN rows where none
+    # (S, N_SHAPE_DNA) float16: Shape-DNA (sparseshape.bof; the evaluation's fusion rounds it the same way), NaN
+    # rows where none
+    shape_dna: np.ndarray
     # (S, d (d + 1) / 2) float16 (the values `sparseshape.covariance` rounds to): the log-covariance of each shape's
     # descriptors, NaN rows where none; and of its partial version's (Params.augment), NaN rows where none
     covariance: np.ndarray
@@ -84,7 +86,7 @@ def empty_snapshot(n_times: int = 10, n_atoms: int = 12) -> IndexSnapshot:
         np.zeros(0, dtype=object),
         np.zeros(0, dtype=bool),
         np.zeros((0, N_WORDS), dtype=np.float16),
-        np.zeros((0, N_SHAPE_DNA), dtype=np.float32),
+        np.zeros((0, N_SHAPE_DNA), dtype=np.float16),
         np.zeros((0, covariance_length(n_times)), dtype=np.float16),
         np.zeros((0, covariance_length(n_times)), dtype=np.float16),
         np.zeros((0, N_BINS), dtype=np.uint8),
@@ -182,7 +184,7 @@ class ShapeIndex:
         labels = _objects(_shared([r.label for r in fresh]))
         thumbnails = np.array([bool(r.thumbnail_key) for r in fresh], dtype=bool)
         bofs = _vectors(fresh, "bof", N_WORDS).astype(np.float16)
-        dnas = _vectors(fresh, "shape_dna", N_SHAPE_DNA)
+        dnas = _vectors(fresh, "shape_dna", N_SHAPE_DNA).astype(np.float16)
         covariances = _vectors(fresh, "covariance", snap.covariance.shape[1]).astype(np.float16)
         versions = _vectors(fresh, "version_covariance", snap.covariance.shape[1]).astype(np.float16)
         d2s = _histograms(fresh)

@@ -482,7 +482,8 @@ def _complete_ranking(
         assert calibrator is not None
         ours = np.stack([calibrator(row, i) for i, row in enumerate(complete)])
     if shipped_bof is not None:
-        dna = baselines.shape_dna_distances(db_dna, db_dna)
+        held = db_dna.astype(np.float16)  # as the service's index holds them (the Shape-DNA baseline: float64)
+        dna = baselines.shape_dna_distances(held, held)
         fused_with = baselines.l1_distances(shipped_bof, shipped_bof)
         between = d2 = None
         if covariances is not None and run.ranking.covariance_fusion > 0:

@@ -142,10 +142,16 @@ def test_bag_of_features_rows_follow_their_shapes_and_are_nan_where_none(store):
         a = _ready_shape(session, 1, "cat")
         b = _ready_shape(session, 2, "dog")
         histogram = np.linspace(0, 1, 64, dtype=np.float32)
-        ShapeRepository(session).put_dictionary(b, "v1", np.full((10, 12), 2, dtype=np.float32), 0.0, bof=histogram)
+        dna = np.linspace(12.5, 400.0, 30, dtype=np.float32)  # unit-area eigenvalues: about 4 pi i
+        d2 = np.arange(32, dtype=np.uint8) * 8
+        ShapeRepository(session).put_dictionary(b, "v1", np.full((10, 12), 2, dtype=np.float32), 0.0, bof=histogram,
+                                                shape_dna=dna, d2=d2)
     snap = index.refresh()
     assert snap.bof.shape == (2, 64) and snap.bof.dtype == np.float16  # held as float16 (docs/performance.md)
     assert np.isnan(snap.bof[0]).all() and np.array_equal(snap.bof[1], histogram.astype(np.float16))
+    assert snap.shape_dna.dtype == np.float16 and np.isnan(snap.shape_dna[0]).all()  # Shape-DNA as float16 too
+    np.testing.assert_array_equal(snap.shape_dna[1], dna.astype(np.float16))
+    assert snap.d2.dtype == np.uint8 and not snap.d2[0].any() and snap.d2[1].tolist() == d2.tolist()  # 0: none
     dogs = snap.select(label="dog")
     assert dogs.ids.tolist() == [b] and np.array_equal(dogs.bof[0], histogram.astype(np.float16))
     index.remove(a)
