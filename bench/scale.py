@@ -116,7 +116,8 @@ def index_bytes(dictionaries: np.ndarray, row_labels: list[str]) -> dict:
     dna = np.full((S, N_SHAPE_DNA), np.nan, dtype=np.float16)
     covariance = np.full((S, covariance_length(dictionaries.shape[1])), np.nan, dtype=np.float16)
     d2 = np.zeros((S, N_BINS), dtype=np.uint8)
-    snapshot = IndexSnapshot(ids, dictionaries, labels, np.zeros(S, dtype=bool), bof, dna, covariance, covariance, d2)
+    snapshot = IndexSnapshot(ids, dictionaries, labels, np.zeros(S, dtype=bool), bof, dna, covariance, covariance, d2,
+                             d2)
 
     def strings(column: np.ndarray) -> int:
         distinct = {id(v): v for v in column.tolist() if v is not None}
@@ -124,7 +125,7 @@ def index_bytes(dictionaries: np.ndarray, row_labels: list[str]) -> dict:
 
     parts = {name: int(getattr(snapshot, name).nbytes)
              for name in ("ids", "dictionaries", "thumbnails", "bof", "shape_dna", "covariance", "version_covariance",
-                          "d2")}
+                          "d2", "version_d2")}
     parts["labels"] = strings(snapshot.labels)
     return {"index_bytes": sum(parts.values()), "index_bytes_by_column": parts}
 

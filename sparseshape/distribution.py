@@ -5,7 +5,8 @@ docs/method.md §7). The other three (HKS bag-of-features, Shape-DNA, the descri
 they see the surface as its bending leaves it. D2 is the one extrinsic: how far apart in space the surface's points
 lie, which tells a cup from a vase of the same intrinsic make. It changes with pose, so it weighs no more than any
 other global descriptor; measured on complete queries of a set of poses (sumner_poses) fused at a fifth, it
-changed no result (docs/evaluation.md "The D2 shape distribution").
+changed no result (docs/evaluation.md "The D2 shape distribution"). A partial query is compared with the nearer of
+a candidate's own histogram and that of its partial version (`partial_d2_distances`), as for the covariance.
 
 Points are drawn uniformly over the surface's area (so the mesh's resolution does not matter), distances are
 divided by their mean (so its scale does not), and the histogram is held as 32 bytes, each bin rounded to 255ths
@@ -77,3 +78,13 @@ def d2_distances(query: np.ndarray, database: np.ndarray) -> np.ndarray:
         q = q / q.sum()
         db = db / db.sum(axis=1, keepdims=True)
     return np.abs(db - q[None, :]).sum(axis=1)
+
+
+def partial_d2_distances(query: np.ndarray, own: np.ndarray, versions: np.ndarray) -> np.ndarray:
+    """Distance of a *partial* query's D2 histogram to each candidate: to the nearer of the candidate's own
+    histogram and its partial version's (``versions``, of the version its dictionary also learned from,
+    `Params.augment`; a zero row where it has none, which leaves its own). A cut tip takes the longest distances
+    with it, so a part of a shape is nearer a version with parts missing than the whole."""
+    d_own = d2_distances(query, own)
+    d_versions = d2_distances(query, versions)
+    return np.where(np.isnan(d_versions), d_own, np.fmin(d_own, d_versions))

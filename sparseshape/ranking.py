@@ -61,6 +61,10 @@ class Ranking:
         With ``scope="complete"``: a query *with* a boundary is fused too, with the covariance row alone at this
         weight, its distance to each candidate that to the nearer of the candidate's own covariance and its
         partial version's (`sparseshape.covariance.partial_distances`); 0: partial queries by eq. 9 alone.
+    partial_d2_fusion : float in [0, 1 - partial_covariance_fusion]
+        With ``scope="complete"``: a query with a boundary is fused with the D2 distance too, at this weight, to
+        the nearer of the candidate's own D2 distribution and its partial version's
+        (`sparseshape.distribution.partial_d2_distances`).
     fusion_scale : {"std", "robust", "rank"}
         How each row is put on a common scale before the fusion (`standardised`): minus its mean over its
         standard deviation; minus its median over its scaled median absolute deviation; or how many candidates
@@ -101,6 +105,7 @@ class Ranking:
     fusion_scale: str = "std"
     covariance_fusion: float = 0.0
     partial_covariance_fusion: float = 0.0
+    partial_d2_fusion: float = 0.0
     d2_fusion: float = 0.0
 
     def __post_init__(self) -> None:
@@ -128,8 +133,13 @@ class Ranking:
             )
         if not 0 <= self.partial_covariance_fusion <= 1:
             raise ValueError(f"partial_covariance_fusion must be in [0, 1]; got {self.partial_covariance_fusion}")
-        if self.partial_covariance_fusion > 0 and self.scope == "all":
-            raise ValueError("partial_covariance_fusion is for scope 'complete' (scope 'all' fuses partial queries "
+        if not 0 <= self.partial_d2_fusion <= 1 - self.partial_covariance_fusion + 1e-12:
+            raise ValueError(
+                f"partial_d2_fusion must be in [0, 1 - partial_covariance_fusion]; got {self.partial_d2_fusion}"
+            )
+        if (self.partial_covariance_fusion > 0 or self.partial_d2_fusion > 0) and self.scope == "all":
+            raise ValueError("partial_covariance_fusion and partial_d2_fusion are for scope 'complete' (scope 'all' "
+                             "fuses partial queries "
                              "as complete ones)")
         if self.sample_shapes < 0:
             raise ValueError(f"sample_shapes must be >= 0 (0: every library shape); got {self.sample_shapes}")
@@ -147,7 +157,7 @@ class Ranking:
     def fuses(self, has_boundary: bool) -> bool:
         """Whether a query with (or without) a boundary is ranked by a fusion with the global descriptor."""
         fused = self.fusion > 0 or self.dna_fusion > 0 or self.covariance_fusion > 0 or self.d2_fusion > 0
-        if has_boundary and self.partial_covariance_fusion > 0:
+        if has_boundary and (self.partial_covariance_fusion > 0 or self.partial_d2_fusion > 0):
             return True
         return fused and (self.scope == "all" or not has_boundary)
 
@@ -308,7 +318,7 @@ def expanded(
 PRESET_RANKINGS: dict[str, Ranking] = {
     "paper": Ranking(),
     "robust": Ranking(fusion=1 / 5, dna_fusion=1 / 5, covariance_fusion=1 / 5, d2_fusion=1 / 5,
-                      partial_covariance_fusion=1 / 4, fusion_scale="robust"),
+                      partial_covariance_fusion=1 / 4, partial_d2_fusion=1 / 4, fusion_scale="robust"),
 }
 
 

@@ -51,6 +51,7 @@ def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
     bof_s = time.perf_counter() - started
     started = time.perf_counter()
     d2 = d2_or_none(mesh.vertices, mesh.faces) if uses_d2(params) else None
+    d2_of_version = version_d2(mesh, params)
     d2_s = time.perf_counter() - started
 
     descriptors_key = ctx.blobs.put_arrays(
@@ -79,7 +80,7 @@ def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
             shape_dna=None if global_features is None else global_features.shape_dna,
             covariance=None if global_features is None else log_covariance_or_none(description.descriptors),
             version_covariance=None if global_features is None else version_covariance(description),
-            d2=d2,
+            d2=d2, version_d2=d2_of_version,
         )
 
     try:
@@ -90,11 +91,29 @@ def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
 
 
 def uses_d2(params: Params) -> bool:
-    """Whether the preset's ranking fuses complete queries with the D2 distribution (`sparseshape.distribution`);
-    a stored shape with a boundary gets one too, as it gets the other global descriptors."""
+    """Whether the preset's ranking fuses some query with the D2 distribution (`sparseshape.distribution`); a
+    stored shape with a boundary gets one too, as it gets the other global descriptors."""
     from sparseshape.ranking import PRESET_RANKINGS
 
-    return PRESET_RANKINGS[params.preset].d2_fusion > 0
+    ranking = PRESET_RANKINGS[params.preset]
+    return ranking.d2_fusion > 0 or ranking.partial_d2_fusion > 0
+
+
+def version_d2(mesh: Mesh, params: Params) -> np.ndarray | None:
+    """The D2 histogram of the shape's partial version (the first of `sparseshape.pipeline.partial_versions`, the
+    one its dictionary learned from: the same mesh gives the same version), which a partial query is also compared
+    with; an empty array for a shape without one (as `version_covariance`); None when the preset's ranking does
+    not fuse partial queries with D2. The version is cut again (about 0.13 s at 10,000 vertices): `describe` does
+    not return it."""
+    from sparseshape.distribution import d2_or_none
+    from sparseshape.pipeline import partial_versions
+    from sparseshape.ranking import PRESET_RANKINGS
+
+    if PRESET_RANKINGS[params.preset].partial_d2_fusion == 0:
+        return None
+    versions = partial_versions(mesh, params)
+    histogram = d2_or_none(versions[0].vertices, versions[0].faces) if versions else None
+    return np.zeros(0, dtype=np.uint8) if histogram is None else histogram
 
 
 def version_covariance(description: ShapeDescription) -> np.ndarray | None:

@@ -167,8 +167,8 @@ def reindex(
     Shape-DNA, a descriptor covariance or a D2 distribution (described before they existed, or open shapes
     described by an earlier version, which stored none for them): until then a complete query is ranked by eq. 9
     alone, or fused without the missing one. A missing covariance is first filled from the shape's stored
-    descriptors and a missing D2 from its stored mesh, without a job; a missing partial version's covariance needs
-    the shape described again (its versions are not stored).
+    descriptors and a missing D2 from its stored mesh, without a job; a missing partial version's covariance or D2
+    needs the shape described again (its versions are not stored).
 
     Resumable: a rerun skips shapes already at the target and waits on jobs already queued. The workers
     describe with their own SPARSESHAPE_PRESET, which must be the target; the API serves only dictionaries of
@@ -216,6 +216,8 @@ def reindex(
             missing = or_(missing, Dictionary.d2.is_(None))
         if ranking.partial_covariance_fusion > 0 and params.augment is not None:  # versions are not stored: describe
             missing = or_(missing, Dictionary.version_covariance.is_(None))
+        if ranking.partial_d2_fusion > 0 and params.augment is not None:
+            missing = or_(missing, Dictionary.version_d2.is_(None))
         no_global = select(Dictionary.shape_id).where(Dictionary.params_version == target, missing)
         stale = or_(stale, Shape.id.in_(no_global))  # open ones too: any stored shape is a candidate
     with transaction(writer) as session:

@@ -547,18 +547,22 @@ def _uses_covariance(params: Any) -> bool:
 
 
 def _query_d2(mesh: Any, query: Any, params: Any) -> Any:
-    """The D2 histogram (`sparseshape.distribution`) of the query's largest piece, as stored shapes keep theirs
-    and as its bag-of-features is taken, when its preset fuses complete queries with it and it has no boundary;
-    else None (timed as ``query.timings["d2"]``)."""
+    """The query's D2 histogram (`sparseshape.distribution`) when its preset fuses queries of its kind with it,
+    else None (timed as ``query.timings["d2"]``): of a complete query's largest piece, as stored shapes keep theirs
+    and as its bag-of-features is taken; of every piece of a partial one, as the evaluation measured it."""
     from sparseshape.distribution import d2_or_none
     from sparseshape.pieces import split_pieces
     from sparseshape.ranking import PRESET_RANKINGS
 
-    if params is None or query.boundary_vertices_excluded or PRESET_RANKINGS[params.preset].d2_fusion == 0:
+    if params is None:
+        return None
+    ranking = PRESET_RANKINGS[params.preset]
+    partial = bool(query.boundary_vertices_excluded)
+    if (ranking.partial_d2_fusion if partial else ranking.d2_fusion) == 0:
         return None
     started = time.perf_counter()
-    largest = split_pieces(mesh)[0].mesh
-    histogram = d2_or_none(largest.vertices, largest.faces)
+    described = mesh if partial else split_pieces(mesh)[0].mesh
+    histogram = d2_or_none(described.vertices, described.faces)
     query.timings["d2"] = time.perf_counter() - started
     return histogram
 

@@ -153,8 +153,8 @@ class DescribedQuery:
     shape_dna : ndarray of shape (30,), float32, or None -- its Shape-DNA, when ``bof`` is given
     covariance : ndarray, float32, or None -- the log-covariance of its descriptors (`sparseshape.covariance`), when
     the preset's ranking fuses some query with it
-    d2 : ndarray of shape (32,), uint8, or None -- the D2 histogram of a query without boundary
-    (`sparseshape.distribution`), when the preset's ranking fuses complete queries with it
+    d2 : ndarray of shape (32,), uint8, or None -- the D2 histogram of the query (`sparseshape.distribution`), when
+    the preset's ranking fuses queries of its kind (with or without boundary) with it
     """
 
     descriptors: np.ndarray

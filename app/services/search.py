@@ -25,7 +25,7 @@ from app.store.repositories import ShapeRepository
 from sparseshape import similarity
 from sparseshape.bof import l1_distances, shape_dna_distances
 from sparseshape.covariance import covariance_distances, partial_distances
-from sparseshape.distribution import d2_distances
+from sparseshape.distribution import d2_distances, partial_d2_distances
 from sparseshape.ranking import PRESET_RANKINGS, Ranking, fuse, without
 
 EXPIRED = "the query expired; search again"
@@ -152,7 +152,7 @@ def search_similar(
     query_bof = snapshot.bof[own] if complete and own is not None else None
     query_dna = snapshot.shape_dna[own] if complete and own is not None else None
     query_covariance = snapshot.covariance[own] if own is not None else None  # partial queries fuse it too
-    query_d2 = snapshot.d2[own] if complete and own is not None else None
+    query_d2 = snapshot.d2[own] if own is not None else None  # partial queries fuse it too
     return _rank(
         services, candidates, distances, 0.0, score_s, top_k, info, started, exclude_id=shape_id,
         query_bof=query_bof, query_dna=query_dna, query_covariance=query_covariance, query_d2=query_d2,
@@ -300,7 +300,7 @@ def _ranking_scores(
     `_partial_scores`."""
     ranking = PRESET_RANKINGS[services.params.preset]
     if query.boundary_vertices_excluded != 0:
-        return _partial_scores(ranking, candidates, distances, positions, query_covariance)
+        return _partial_scores(ranking, candidates, distances, positions, query_covariance, query_d2)
     if ranking.fusion == 0:
         return distances, "raw", None
     if query_bof is None or not np.isfinite(query_bof).all():
@@ -347,32 +347,73 @@ def _partial_scores(
     distances: np.ndarray,
     positions: np.ndarray,
     query_covariance: np.ndarray | None,
+    query_d2: np.ndarray | None = None,
 ) -> tuple[np.ndarray, str, str | None]:
-    """A query with a boundary: eq. 9 (``"raw"``), or under a ranking with ``partial_covariance_fusion``
-    ``fuse(eq. 9, covariance distance, partial_covariance_fusion)``, the distance to the nearer of each candidate's
-    own covariance and its partial version's (`sparseshape.covariance.partial_distances`; its own alone for a
-    candidate stored before the version's covariance existed, which the reason then says)."""
-    if ranking.partial_covariance_fusion == 0:
+    """A query with a boundary: eq. 9 (``"raw"``), or under a ranking with ``partial_covariance_fusion`` and
+    ``partial_d2_fusion`` ``fuse(eq. 9, covariance distance, partial_covariance_fusion, also=[(D2 distance,
+    partial_d2_fusion)])``, each distance to the nearer of the candidate's own descriptor and its partial
+    version's (`sparseshape.covariance.partial_distances`, `sparseshape.distribution.partial_d2_distances`; its
+    own alone for a candidate stored before the version's existed, which the reason then says). Where the query or
+    some candidate has no covariance, or no D2, that row is left out (the other keeps its weight, eq. 9 the rest)
+    and the reason says so; without either, eq. 9 alone."""
+    if not ranking.fuses(has_boundary=True):
         return distances, "raw", "the query has a boundary (a partial query): eq. 9 alone"
-    if query_covariance is None or not np.isfinite(query_covariance).all():
-        return distances, "raw", "no descriptor covariance for the query (too few descriptors): eq. 9 alone"
     scored = positions[np.isfinite(distances[positions])]
     if scored.size == 0:
         return distances, "raw", None
+    rows: list[tuple[np.ndarray, float]] = []
+    notes: list[str] = []
+    if ranking.partial_covariance_fusion > 0:
+        row, note = _partial_covariance_row(candidates, scored, query_covariance)
+        if row is not None:
+            rows.append((row, ranking.partial_covariance_fusion))
+        notes += [note] if note else []
+    if ranking.partial_d2_fusion > 0:
+        row, note = _partial_d2_row(candidates, scored, query_d2)
+        if row is not None:
+            rows.append((row, ranking.partial_d2_fusion))
+        notes += [note] if note else []
+    reason = "; ".join(notes) or None
+    if not rows:
+        return distances, "raw", f"{reason}: eq. 9 alone"
+    (first, weight), rest = rows[0], rows[1:]
+    scores = np.full(distances.shape, np.inf)
+    scores[scored] = fuse(distances[scored], first, weight, also=rest, scale=ranking.fusion_scale)
+    return scores, "fused", reason
+
+
+def _partial_covariance_row(
+    candidates: IndexSnapshot, scored: np.ndarray, query: np.ndarray | None
+) -> tuple[np.ndarray | None, str | None]:
+    """The partial query's covariance distances to ``scored`` (or None) and what the reason should say."""
+    if query is None or not np.isfinite(query).all():
+        return None, "no descriptor covariance for the query (too few descriptors)"
     own = candidates.covariance[scored]
     if not np.isfinite(own).all():
-        return distances, "raw", ("some candidates were stored without a descriptor covariance: run "
-                                  "`sparseshape reindex`")
+        return None, "some candidates were stored without a descriptor covariance: run `sparseshape reindex`"
     versions = candidates.version_covariance[scored]
-    reason = None
+    note = None
     if not np.isfinite(versions).all():
-        reason = ("some candidates have no partial version's covariance (stored before it existed, or too small to "
-                  "cut): compared by their own; `sparseshape reindex` adds it to the former")
-    scores = np.full(distances.shape, np.inf)
-    covariance = partial_distances(query_covariance, own, versions)
-    scores[scored] = fuse(distances[scored], covariance, ranking.partial_covariance_fusion,
-                          scale=ranking.fusion_scale)
-    return scores, "fused", reason
+        note = ("some candidates have no partial version's covariance (stored before it existed, or too small to "
+                "cut): compared by their own; `sparseshape reindex` adds it to the former")
+    return partial_distances(query, own, versions), note
+
+
+def _partial_d2_row(
+    candidates: IndexSnapshot, scored: np.ndarray, query: np.ndarray | None
+) -> tuple[np.ndarray | None, str | None]:
+    """The partial query's D2 distances to ``scored`` (or None) and what the reason should say."""
+    if query is None or not query.any():
+        return None, "no D2 distribution for the query"
+    own = candidates.d2[scored]
+    if not own.any(axis=1).all():
+        return None, "some candidates were stored without a D2 distribution: run `sparseshape reindex`"
+    versions = candidates.version_d2[scored]
+    note = None
+    if not versions.any(axis=1).all():
+        note = ("some candidates have no partial version's D2 distribution (stored before it existed, or too small "
+                "to cut): compared by their own; `sparseshape reindex` adds it to the former")
+    return partial_d2_distances(query, own, versions), note
 
 
 def _all_finite(query: np.ndarray | None, candidates: np.ndarray) -> bool:

@@ -43,7 +43,10 @@ class IndexSnapshot:
     # descriptors, NaN rows where none; and of its partial version's (Params.augment), NaN rows where none
     covariance: np.ndarray
     version_covariance: np.ndarray
-    d2: np.ndarray  # (S, N_BINS) uint8: the D2 histogram of each shape (sparseshape.distribution), zero rows where none
+    # (S, N_BINS) uint8: the D2 histogram of each shape (sparseshape.distribution), zero rows where none; and of
+    # its partial version's, zero rows where none
+    d2: np.ndarray
+    version_d2: np.ndarray
 
     @property
     def size(self) -> int:
@@ -72,6 +75,7 @@ class IndexSnapshot:
             self.covariance[mask],
             self.version_covariance[mask],
             self.d2[mask],
+            self.version_d2[mask],
         )
 
     def position(self, shape_id: int) -> int | None:
@@ -89,6 +93,7 @@ def empty_snapshot(n_times: int = 10, n_atoms: int = 12) -> IndexSnapshot:
         np.zeros((0, N_SHAPE_DNA), dtype=np.float16),
         np.zeros((0, covariance_length(n_times)), dtype=np.float16),
         np.zeros((0, covariance_length(n_times)), dtype=np.float16),
+        np.zeros((0, N_BINS), dtype=np.uint8),
         np.zeros((0, N_BINS), dtype=np.uint8),
     )
 
@@ -158,7 +163,7 @@ class ShapeIndex:
         query = self._searchable(
             Shape.id, Shape.label, Shape.thumbnail_key, Dictionary.data, Dictionary.n_times,
             Dictionary.n_atoms, Dictionary.bof, Dictionary.shape_dna, Dictionary.covariance,
-            Dictionary.version_covariance, Dictionary.d2,
+            Dictionary.version_covariance, Dictionary.d2, Dictionary.version_d2,
         ).order_by(Shape.id)
         if self._watermark is not None and snap.size:
             query = query.where(Shape.updated_at >= self._watermark - timedelta(seconds=1))
@@ -187,7 +192,7 @@ class ShapeIndex:
         dnas = _vectors(fresh, "shape_dna", N_SHAPE_DNA).astype(np.float16)
         covariances = _vectors(fresh, "covariance", snap.covariance.shape[1]).astype(np.float16)
         versions = _vectors(fresh, "version_covariance", snap.covariance.shape[1]).astype(np.float16)
-        d2s = _histograms(fresh)
+        d2s, version_d2s = _histograms(fresh, "d2"), _histograms(fresh, "version_d2")
         added = ~np.isin(new_ids, snap.ids)
         if (keep | reread).all() and (snap.size == 0 or not added.any() or new_ids[added][0] > snap.ids[-1]):
             # the usual case: nothing gone and new shapes above every held id (they become ready in id order):
@@ -197,7 +202,8 @@ class ShapeIndex:
             for old, new in ((snap.ids, new_ids), (snap.dictionaries, new_dicts), (snap.labels, labels),
                              (snap.thumbnails, thumbnails), (snap.bof, bofs),
                              (snap.shape_dna, dnas), (snap.covariance, covariances),
-                             (snap.version_covariance, versions), (snap.d2, d2s)):
+                             (snap.version_covariance, versions), (snap.d2, d2s),
+                             (snap.version_d2, version_d2s)):
                 if not old.size:  # the first load: no copy at all
                     columns.append(new)
                     continue
@@ -218,6 +224,7 @@ class ShapeIndex:
                 np.concatenate([snap.covariance[keep], covariances])[order],
                 np.concatenate([snap.version_covariance[keep], versions])[order],
                 np.concatenate([snap.d2[keep], d2s])[order],
+                np.concatenate([snap.version_d2[keep], version_d2s])[order],
             )
         self._count, self._watermark = count, newest
 
@@ -252,13 +259,14 @@ def _vectors(rows: Sequence[Any], column: str, length: int) -> np.ndarray:
     return out
 
 
-def _histograms(rows: Sequence[Any]) -> np.ndarray:
-    """(len(rows), N_BINS) uint8 from each row's ``d2`` blob (`sparseshape.distribution`); a zero row (no counts)
-    for a dictionary stored without one."""
+def _histograms(rows: Sequence[Any], column: str) -> np.ndarray:
+    """(len(rows), N_BINS) uint8 from each row's ``column`` blob (a D2 histogram, `sparseshape.distribution`); a
+    zero row (no counts) for a dictionary stored without one."""
     out = np.zeros((len(rows), N_BINS), dtype=np.uint8)
     for i, r in enumerate(rows):
-        if r.d2 is not None and len(r.d2) == N_BINS:
-            out[i] = np.frombuffer(r.d2, dtype=np.uint8)
+        blob = getattr(r, column)
+        if blob is not None and len(blob) == N_BINS:
+            out[i] = np.frombuffer(blob, dtype=np.uint8)
     return out
 
 

@@ -132,6 +132,9 @@ class Dictionary(Base):
     # uint8 (32,): the D2 shape distribution of its mesh (sparseshape.distribution); NULL as ``bof`` is, and for
     # shapes described before the column
     d2: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
+    # uint8 (32,): the D2 distribution of its partial version (Params.augment), which a partial query is also
+    # compared with; empty for a shape that has no version; NULL before the column
+    version_d2: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
     created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
 
 

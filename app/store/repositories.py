@@ -116,11 +116,13 @@ class ShapeRepository:
         self, shape_id: int, params_version: str, dictionary: np.ndarray, training_error: float | None,
         bof: np.ndarray | None = None, shape_dna: np.ndarray | None = None, covariance: np.ndarray | None = None,
         version_covariance: np.ndarray | None = None, d2: np.ndarray | None = None,
+        version_d2: np.ndarray | None = None,
     ) -> None:
         """Replace the shape's dictionary for this params version (idempotent on re-run); ``bof``, ``shape_dna``
         and ``covariance`` are the shape's global descriptors (`sparseshape.bof`, `sparseshape.covariance`), None
         when its preset does not fuse; ``version_covariance`` its partial version's covariance (an empty array:
-        the shape has no version); ``d2`` its D2 histogram (`sparseshape.distribution`, uint8)."""
+        the shape has no version); ``d2`` its D2 histogram (`sparseshape.distribution`, uint8) and ``version_d2``
+        its partial version's (empty: no version)."""
         array = np.ascontiguousarray(dictionary, dtype=np.float32)
         self.session.execute(
             delete(Dictionary).where(
@@ -139,7 +141,8 @@ class ShapeRepository:
                 shape_dna=_float32_bytes(shape_dna),
                 covariance=_float32_bytes(covariance),
                 version_covariance=_float32_bytes(version_covariance),
-                d2=None if d2 is None else np.ascontiguousarray(d2, dtype=np.uint8).tobytes(),
+                d2=_uint8_bytes(d2),
+                version_d2=_uint8_bytes(version_d2),
             )
         )
         self.session.flush()
@@ -147,6 +150,10 @@ class ShapeRepository:
 
 def dictionary_array(row: Dictionary) -> np.ndarray:
     return np.frombuffer(row.data, dtype=np.float32).reshape(row.n_times, row.n_atoms)
+
+
+def _uint8_bytes(array: np.ndarray | None) -> bytes | None:
+    return None if array is None else np.ascontiguousarray(array, dtype=np.uint8).tobytes()
 
 
 def _float32_bytes(array: np.ndarray | None) -> bytes | None:

@@ -1,17 +1,22 @@
-"""The D2 shape distribution of every database shape (`sparseshape.distribution`), run in worker processes.
+"""The D2 shape distributions the fusion reads (`sparseshape.distribution`), run in worker processes: of every
+database shape, of its partial version, and of every partial query.
 
 Apart from `sparseshape.evaluation.tasks` on purpose: the cache keys descriptors by the source of the modules that
-compute them (`sparseshape.evaluation.cache`), and a global descriptor added to the fusion must not re-describe.
+compute them (`sparseshape.evaluation.cache`), and a global descriptor added to the fusion must not re-describe. A
+partial query's cut is made again here (the cache keeps a cut's statistics, not its mesh), by the same generator
+with the same seed as `tasks.query_task`'s.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from sparseshape.distribution import d2_or_none
+from sparseshape.distribution import N_BINS, d2_or_none
 from sparseshape.errors import ShapeError
-from sparseshape.evaluation.cache import cache_file, entry_key, load, save
-from sparseshape.mesh import load_mesh
+from sparseshape.evaluation.cache import StageKeys, cache_file, cut_key, entry_key, load, save
+from sparseshape.evaluation.tasks import QueryJob, _Levels
+from sparseshape.mesh import Mesh, load_mesh
+from sparseshape.pipeline import Params, partial_versions
 
 
 def d2_task(path: str, sha256: str, key: str, cache: str | None) -> np.ndarray | None:
@@ -21,9 +26,50 @@ def d2_task(path: str, sha256: str, key: str, cache: str | None) -> np.ndarray |
     if stored is not None:
         return None if stored["d2"].size == 0 else stored["d2"]
     try:
-        mesh = load_mesh(path)
+        histogram = _histogram(load_mesh(path))
     except ShapeError:
-        return None
-    histogram = d2_or_none(mesh.vertices, mesh.faces)
+        histogram = None
     save(file, {"d2": np.zeros(0, dtype=np.uint8) if histogram is None else histogram})
     return histogram
+
+
+def version_d2_task(path: str, sha256: str, params: Params, keys: StageKeys, cache: str | None) -> np.ndarray:
+    """The D2 histogram of the partial version of the shape at ``path`` that its dictionary learns from
+    (`sparseshape.pipeline.partial_versions`, the first; the run's draw): a zero row where it has none."""
+    file = cache_file(cache, "version-distributions", entry_key(keys.versions, keys.distributions, sha256))
+    stored = load(file)
+    if stored is not None:
+        return stored["d2"]
+    histogram = None
+    try:
+        versions = partial_versions(load_mesh(path), params, keys.version_draw)
+        histogram = _histogram(versions[0]) if versions else None
+    except ShapeError:
+        pass
+    row = np.zeros(N_BINS, dtype=np.uint8) if histogram is None else histogram
+    save(file, {"d2": row})
+    return row
+
+
+def query_d2_task(job: QueryJob, keys: StageKeys, cache: str | None) -> list[np.ndarray | None]:
+    """The D2 histogram of each strength of one source's partial queries, every piece of the cut (as uploaded to
+    the service), in ``job.strengths`` order; None where the cut fails or has none."""
+    levels = _Levels(job)
+    out: list[np.ndarray | None] = []
+    for strength in job.strengths:
+        cut_id = cut_key(keys, job.sha256, job.kind, strength, job.targets, job.n_holes, job.cut_seed)
+        file = cache_file(cache, "query-distributions", entry_key(keys.distributions, cut_id))
+        stored = load(file)
+        if stored is None:
+            try:
+                histogram = _histogram(levels.get(strength).query_mesh(keep="pieces"))
+            except ShapeError:
+                histogram = None
+            stored = {"d2": np.zeros(0, dtype=np.uint8) if histogram is None else histogram}
+            save(file, stored)
+        out.append(None if stored["d2"].size == 0 else stored["d2"])
+    return out
+
+
+def _histogram(mesh: Mesh) -> np.ndarray | None:
+    return d2_or_none(mesh.vertices, mesh.faces)

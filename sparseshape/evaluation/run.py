@@ -39,10 +39,10 @@ from threadpoolctl import threadpool_limits
 
 from sparseshape import bof, calibration
 from sparseshape.covariance import covariance_distances, log_covariance, log_covariance_or_none
-from sparseshape.distribution import d2_distances
+from sparseshape.distribution import d2_distances, partial_d2_distances
 from sparseshape.evaluation import baselines, measures, metrics
 from sparseshape.evaluation.cache import StageKeys, code_digest, dictionary_key
-from sparseshape.evaluation.distributions import d2_task
+from sparseshape.evaluation.distributions import d2_task, query_d2_task, version_d2_task
 from sparseshape.evaluation.intervals import RESAMPLES
 from sparseshape.evaluation.measures import DEFAULT_KINDS, KINDS, MODES, PARTIAL, query_id
 from sparseshape.evaluation.report import METHODS, EvaluationReport
@@ -370,9 +370,10 @@ def _partial_queries(
     ]
     with run.timed("partial queries"):
         results = run.map(query_task, tasks, "partial queries")
+    partial_d2 = _partial_distributions(run, database, [task[0] for task in tasks])
     labels = np.array([s.label for s, _ in database])
     records = []
-    for (i, kind), levels in zip(jobs, results, strict=True):
+    for position, ((i, kind), levels) in enumerate(zip(jobs, results, strict=True)):
         shape = database[i][0]
         for level in levels:
             if "error" in level:
@@ -389,12 +390,12 @@ def _partial_queries(
             if run.ranking.scope == "all" and run.ranking.fuses(has_boundary=True):  # as for complete queries
                 also = _global_rows(run.ranking, dna, covariance)
                 ours = fuse(ours, bof, run.ranking.fusion, exclude=i, also=also, scale=run.ranking.fusion_scale)
-            elif run.ranking.partial_covariance_fusion > 0:  # the covariance alone, to the nearer version
-                assert covariance is not None
-                weight = run.ranking.partial_covariance_fusion
+            elif run.ranking.fuses(has_boundary=True):  # the covariance and D2, each to the nearer version
+                rows = _partial_rows(run.ranking, covariance, partial_d2, position, level["strength"])
                 # the source stays among the candidates the rows are scaled over, as in a service that holds it
                 # and a leave-one-out check that drops it from the ranking only (bench.service_parity, issue 13)
-                ours = fuse(ours, covariance, weight, scale=run.ranking.fusion_scale)
+                (first, weight), rest = rows[0], rows[1:]
+                ours = fuse(ours, first, weight, also=rest, scale=run.ranking.fusion_scale)
             if run.ranking.expansion > 0:
                 assert library is not None
                 ours = expanded(ours, library, run.ranking.expansion, run.ranking.expansion_weight, exclude=i)
@@ -405,6 +406,48 @@ def _partial_queries(
     if not records:
         raise ValueError(f"no partial query could be made; see failures: {run.failures}")
     return records
+
+
+@dataclass(frozen=True)
+class _PartialD2:
+    """The D2 histograms a partial query's D2 row is measured with: the database shapes' own and their versions'
+    (zero rows where none), and each job's queries, one per strength (None where none)."""
+
+    own: np.ndarray
+    versions: np.ndarray
+    queries: list[list[np.ndarray | None]]
+    strengths: tuple[int, ...]
+
+
+def _partial_distributions(run: _Run, database: list[Described], jobs: list[QueryJob]) -> _PartialD2 | None:
+    """What `_partial_rows` needs for ``partial_d2_fusion`` (None without it)."""
+    if run.ranking.partial_d2_fusion == 0 or not jobs:
+        return None
+    own = _distributions(run, database, every=True)
+    assert own is not None
+    tasks = [(str(s.path), s.sha256, run.params, run.keys, run.cache) for s, _ in database]
+    versions = np.stack(run.map(version_d2_task, tasks, "D2 of the versions"))
+    queries = run.map(query_d2_task, [(job, run.keys, run.cache) for job in jobs], "D2 of the partial queries")
+    return _PartialD2(own, versions, queries, jobs[0].strengths)
+
+
+def _partial_rows(
+    ranking: Ranking, covariance: np.ndarray | None, d2: _PartialD2 | None, job: int, strength: int
+) -> list[tuple[np.ndarray, float]]:
+    """The rows a partial query's eq. 9 row is fused with under ``scope="complete"``, each with its weight: the
+    covariance and the D2 distance, each to the nearer of the candidate's own and its partial version's."""
+    rows = []
+    if ranking.partial_covariance_fusion > 0:
+        if covariance is None:
+            raise ValueError("partial_covariance_fusion needs the covariance distances of the query")
+        rows.append((covariance, ranking.partial_covariance_fusion))
+    if ranking.partial_d2_fusion > 0:
+        assert d2 is not None
+        query = d2.queries[job][d2.strengths.index(strength)]
+        if query is None:
+            raise ValueError("partial_d2_fusion needs the D2 distribution of every partial query")
+        rows.append((partial_d2_distances(query, d2.own, d2.versions), ranking.partial_d2_fusion))
+    return rows
 
 
 def _job(shape: _Shape, kind: str, plan: _Plan) -> QueryJob:
@@ -516,11 +559,11 @@ def _global_rows(
     return rows
 
 
-def _distributions(run: _Run, database: list[Described]) -> np.ndarray | None:
+def _distributions(run: _Run, database: list[Described], every: bool = False) -> np.ndarray | None:
     """The database shapes' D2 histograms (`sparseshape.distribution`) where the ranking fuses complete queries
-    with them, else None. A shape without one (no area) would leave a NaN row; the evaluation's shapes all have
-    one, so it raises instead of ranking on a partial fusion."""
-    if run.ranking.d2_fusion == 0:
+    with them (or ``every`` time), else None. A shape without one (no area) would leave a NaN row; the
+    evaluation's shapes all have one, so it raises instead of ranking on a partial fusion."""
+    if run.ranking.d2_fusion == 0 and not every:
         return None
     tasks = [(str(s.path), s.sha256, run.keys.distributions, run.cache) for s, _ in database]
     histograms = run.map(d2_task, tasks, "D2 distributions")

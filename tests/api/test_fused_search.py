@@ -19,7 +19,7 @@ from app.store.models import utcnow
 from sparseshape import describe_query, load_mesh
 from sparseshape.bof import N_SHAPE_DNA, global_descriptors, l1_distances, shape_dna_distances
 from sparseshape.covariance import covariance_distances, covariance_length, log_covariance, partial_distances
-from sparseshape.distribution import N_BINS, d2_distances, d2_histogram
+from sparseshape.distribution import N_BINS, d2_distances, d2_histogram, partial_d2_distances
 from sparseshape.ranking import PRESET_RANKINGS, fuse
 from tests.conftest import SHAPE_CLASSES, mesh_bytes, procedural_mesh
 
@@ -95,11 +95,17 @@ def test_complete_queries_are_fused_and_partial_ones_raw(make_settings, live_ser
     assert partial["ranking"] == "fused" and partial["ranking_reason"] is None
     versions = _stored(engine, "version_covariance")
     assert all(versions[i] is not None and versions[i].shape == covs[i].shape for i in ids)  # each has a version
+    version_d2s = _stored(engine, "version_d2", np.uint8)
+    assert all(version_d2s[i] is not None and version_d2s[i].shape == (N_BINS,) for i in ids)
     order = [m["shape_id"] for m in partial["matches"]]
     distances = np.array([m["distance"] for m in partial["matches"]])
-    query_cov = describe_upload(holed, "off", params).covariance
-    cov = partial_distances(query_cov, np.stack([covs[i] for i in order]), np.stack([versions[i] for i in order]))
-    fused = fuse(distances, cov, ranking.partial_covariance_fusion, scale=ranking.fusion_scale)
+    described = describe_upload(holed, "off", params)
+    cov = partial_distances(described.covariance, np.stack([covs[i] for i in order]),
+                            np.stack([versions[i] for i in order]))
+    d2 = partial_d2_distances(described.d2, np.stack([d2s[i] for i in order]),
+                              np.stack([version_d2s[i] for i in order]))
+    fused = fuse(distances, cov, ranking.partial_covariance_fusion, also=[(d2, ranking.partial_d2_fusion)],
+                 scale=ranking.fusion_scale)
     assert order == np.array(order)[np.lexsort((order, fused))].tolist()
 
     # a shape stored before Shape-DNA: the complete query is fused without it (the rest a quarter each), and says
@@ -172,6 +178,7 @@ def test_shape_dna_and_the_covariance_decide_between_candidates_that_eq9_and_the
     candidates = IndexSnapshot(
         np.arange(1, n + 1), np.zeros((n, 10, 12), np.float32), np.array(["a"] * n, dtype=object),
         np.zeros(n, bool), histograms, dnas, covariances, covariances.copy(), np.full((n, N_BINS), 7, np.uint8),
+        np.full((n, N_BINS), 7, np.uint8),
     )
     distances = np.array([0.1, 0.1, 0.1])
     services = SimpleNamespace(params=SimpleNamespace(preset="robust"))
@@ -216,24 +223,34 @@ def test_a_partial_query_is_fused_with_the_nearer_of_each_candidates_own_and_ver
     candidates = IndexSnapshot(
         np.arange(1, n + 1), np.zeros((n, 10, 12), np.float32), np.array(["a"] * n, dtype=object),
         np.zeros(n, bool), np.full((n, 64), 1 / 64, np.float16), np.ones((n, N_SHAPE_DNA), np.float32), own,
-        versions, np.full((n, N_BINS), 7, np.uint8),
+        versions, np.full((n, N_BINS), 7, np.uint8), np.full((n, N_BINS), 7, np.uint8),
     )
     distances = np.array([0.1, 0.1, 0.1])
     services = SimpleNamespace(params=SimpleNamespace(preset="robust"))
     query = QueryInfo(vertices=10, faces=16, descriptors=10, boundary_vertices_excluded=4, components_removed=0,
                       area=1.0)
+    query_d2 = np.full(N_BINS, 7, np.uint8)  # every candidate's: D2 ties them
 
-    def rank(query_covariance=np.zeros(length, np.float32)):
-        return _ranking_scores(services, candidates, distances, np.arange(n), query, None, None, query_covariance)
+    def rank(query_covariance=np.zeros(length, np.float32), d2=query_d2):
+        return _ranking_scores(services, candidates, distances, np.arange(n), query, None, None, query_covariance,
+                               d2)
 
     scores, ranking, reason = rank()
     assert ranking == "fused" and reason is None and int(np.argmin(scores)) == 0
     candidates.version_covariance[0] = np.nan  # stored before the version's covariance: by its own
     scores, ranking, reason = rank()
     assert ranking == "fused" and "partial version" in reason and int(np.argmin(scores)) == 2
+    # D2 tells them apart too: candidate 1's version is the query's, the others' are far
+    candidates.version_d2[[0, 2]] = np.eye(N_BINS, dtype=np.uint8)[0] * 255
+    candidates.d2[[0, 2]] = np.eye(N_BINS, dtype=np.uint8)[0] * 255
+    scores, ranking, reason = rank(query_covariance=None)  # no covariance for the query: D2 alone decides
+    assert ranking == "fused" and "covariance" in reason and int(np.argmin(scores)) == 1
+    candidates.version_d2[1] = 0  # stored before the version's D2: by its own (the same as the query's)
     scores, ranking, reason = rank(query_covariance=None)
-    assert ranking == "raw" and "covariance" in reason
+    assert "partial version's D2" in reason and int(np.argmin(scores)) == 1
+    scores, ranking, reason = rank(query_covariance=None, d2=None)
+    assert ranking == "raw" and "covariance" in reason and "D2" in reason
     candidates.covariance[1] = np.nan
-    scores, ranking, reason = rank()
+    scores, ranking, reason = rank(d2=None)
     assert ranking == "raw" and "reindex" in reason
 

@@ -5,7 +5,8 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from sparseshape.distribution import N_BINS, RANGE, d2_distances, d2_histogram, d2_or_none
+from sparseshape.distribution import N_BINS, RANGE, d2_distances, d2_histogram, d2_or_none, partial_d2_distances
+from sparseshape.ranking import PRESET_RANKINGS, Ranking
 
 
 def _sphere(subdivisions: int = 4) -> trimesh.Trimesh:
@@ -62,3 +63,19 @@ def test_a_mesh_with_no_area_has_none_and_a_missing_row_gives_nan():
     assert distances[0] == 0 and np.isnan(distances[1])
     with pytest.raises(ValueError, match="differ"):
         d2_distances(query, np.zeros((2, N_BINS + 1)))
+
+
+def test_a_partial_query_is_as_far_as_the_nearer_of_a_candidates_own_and_version_histogram():
+    query = _d2(_sphere(2))
+    box = _d2(trimesh.creation.box(extents=[1.0, 1.0, 4.0]).subdivide())
+    own = np.stack([box, box])
+    versions = np.stack([query, np.zeros(N_BINS, np.uint8)])  # candidate 1 has no version: its own counts
+    distances = partial_d2_distances(query, own, versions)
+    assert distances[0] == 0 and distances[1] == pytest.approx(d2_distances(query, own)[1])
+    robust = PRESET_RANKINGS["robust"]
+    assert robust.partial_d2_fusion == pytest.approx(0.25) and robust.partial_covariance_fusion == pytest.approx(0.25)
+    assert Ranking(partial_d2_fusion=0.5).fuses(has_boundary=True)
+    with pytest.raises(ValueError, match="partial_d2_fusion"):
+        Ranking(partial_covariance_fusion=0.75, partial_d2_fusion=0.5)
+    with pytest.raises(ValueError, match="scope"):
+        Ranking(partial_d2_fusion=0.25, scope="all")

@@ -174,6 +174,21 @@ def test_complete_queries_fused_with_d2_alone_rank_as_its_distances_and_describe
     assert [q["rank"] for q in again.queries] == [q["rank"] for q in alone.queries]
 
 
+def test_partial_queries_fused_with_d2_alone_do_not_depend_on_the_dictionaries(dataset, cache):
+    """With ``partial_d2_fusion = 1`` eq. 9 weighs nothing: two runs whose dictionaries differ rank every partial
+    query alike, from one D2 histogram per query, per library shape and per library shape's version."""
+    params = replace(FAST, augment="holes:1")
+    run = dict(kinds=("holes",), strengths=(1,), cache_dir=cache, resamples=100,
+               ranking=Ranking(partial_d2_fusion=1.0))
+    first = engine.run_evaluation(dataset, params, **run)
+    counts = {stage: len(list(cache.rglob(f"{stage}/*.npz")))
+              for stage in ("query-distributions", "version-distributions")}
+    assert counts == {"query-distributions": 9, "version-distributions": 9}
+    other = engine.run_evaluation(dataset, replace(params, max_iter=10), **run)
+    assert [q["rank"]["ours"] for q in other.queries] == [q["rank"]["ours"] for q in first.queries]
+    assert {stage: len(list(cache.rglob(f"{stage}/*.npz"))) for stage in counts} == counts  # read back
+
+
 def test_another_draw_of_versions_re_learns_dictionaries_only(dataset, cache):
     params = replace(FAST, augment="holes:1")
     run = dict(kinds=("holes",), strengths=(1,), cache_dir=cache, resamples=100)

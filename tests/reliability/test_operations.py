@@ -161,7 +161,7 @@ def test_reindex_also_redescribes_shapes_stored_without_a_global_descriptor(make
             session.execute(update(Job).where(Job.id == job.id).values(status="done"))
             ShapeRepository(session).put_dictionary(
                 shape.id, target, np.zeros((10, 12)), 0.0, bof=bof, shape_dna=shape_dna, covariance=covariance,
-                version_covariance=version, d2=np.full(32, 9, np.uint8),
+                version_covariance=version, d2=np.full(32, 9, np.uint8), version_d2=np.full(32, 9, np.uint8),
             )
     # every shape without a histogram, a Shape-DNA, a descriptor covariance or its version's, the open one
     # (boundary 12) too: it is a candidate like any other; those with all four are current, and so is the one whose
@@ -192,7 +192,7 @@ def test_reindex_fills_a_missing_covariance_from_the_stored_descriptors_without_
             session.execute(update(Job).where(Job.id == job.id).values(status="done"))
             ShapeRepository(session).put_dictionary(shape.id, target, np.zeros((10, 12)), 0.0, bof=histogram,
                                                     shape_dna=dna, version_covariance=np.zeros(55),
-                                                    d2=np.full(32, 9, np.uint8))
+                                                    d2=np.full(32, 9, np.uint8), version_d2=np.zeros(0, np.uint8))
             ids.append(shape.id)
         before = session.get(Shape, ids[0]).updated_at
     out = _cli(settings, "reindex", "--no-wait").stdout
@@ -229,7 +229,8 @@ def test_reindex_fills_a_missing_d2_distribution_from_the_stored_mesh_without_a_
                                 mesh_key=key)
             session.execute(update(Job).where(Job.id == job.id).values(status="done"))
             ShapeRepository(session).put_dictionary(shape.id, target, np.zeros((10, 12)), 0.0, bof=histogram,
-                                                    shape_dna=dna, covariance=cov, version_covariance=cov)
+                                                    shape_dna=dna, covariance=cov, version_covariance=cov,
+                                                    version_d2=np.zeros(0, np.uint8))
             ids.append(shape.id)
         before = session.get(Shape, ids[0]).updated_at
     out = _cli(settings, "reindex", "--no-wait").stdout
