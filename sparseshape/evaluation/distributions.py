@@ -15,7 +15,7 @@ from sparseshape.distribution import N_BINS, d2_or_none
 from sparseshape.errors import ShapeError
 from sparseshape.evaluation.cache import StageKeys, cache_file, cut_key, entry_key, load, save
 from sparseshape.evaluation.tasks import QueryJob, _Levels
-from sparseshape.mesh import Mesh, load_mesh
+from sparseshape.mesh import load_mesh
 from sparseshape.pipeline import Params, partial_versions
 
 
@@ -26,7 +26,8 @@ def d2_task(path: str, sha256: str, key: str, cache: str | None) -> np.ndarray |
     if stored is not None:
         return None if stored["d2"].size == 0 else stored["d2"]
     try:
-        histogram = _histogram(load_mesh(path))
+        mesh = load_mesh(path)
+        histogram = d2_or_none(mesh.vertices, mesh.faces)
     except ShapeError:
         histogram = None
     save(file, {"d2": np.zeros(0, dtype=np.uint8) if histogram is None else histogram})
@@ -43,7 +44,7 @@ def version_d2_task(path: str, sha256: str, params: Params, keys: StageKeys, cac
     histogram = None
     try:
         versions = partial_versions(load_mesh(path), params, keys.version_draw)
-        histogram = _histogram(versions[0]) if versions else None
+        histogram = d2_or_none(versions[0].vertices, versions[0].faces) if versions else None
     except ShapeError:
         pass
     row = np.zeros(N_BINS, dtype=np.uint8) if histogram is None else histogram
@@ -62,14 +63,11 @@ def query_d2_task(job: QueryJob, keys: StageKeys, cache: str | None) -> list[np.
         stored = load(file)
         if stored is None:
             try:
-                histogram = _histogram(levels.get(strength).query_mesh(keep="pieces"))
+                cut = levels.get(strength).query_mesh(keep="pieces")
+                histogram = d2_or_none(cut.vertices, cut.faces)
             except ShapeError:
                 histogram = None
             stored = {"d2": np.zeros(0, dtype=np.uint8) if histogram is None else histogram}
             save(file, stored)
         out.append(None if stored["d2"].size == 0 else stored["d2"])
     return out
-
-
-def _histogram(mesh: Mesh) -> np.ndarray | None:
-    return d2_or_none(mesh.vertices, mesh.faces)

@@ -253,13 +253,14 @@ def run_evaluation(
             with run.timed("complete"):
                 complete = _score(run, stack, [r["descriptors"] for _, r in database], "complete shapes")
         calibrator = _calibrator(run, stack, complete, [s.sha256 for s, _ in database])
+        db_d2 = _distributions(run, database)  # read once: complete and partial queries fuse the same rows
         if complete is not None:
             library = _complete_ranking(
                 run, complete, db_dna, _shipped_bof(database, ranking), calibrator, db_covariance,
-                _distributions(run, database),
+                db_d2 if ranking.d2_fusion > 0 else None,
             )
         records = _partial_queries(
-            run, database, plan, scoring, vocabulary, (db_bof, db_dna), swept, calibrator, library
+            run, database, plan, scoring, vocabulary, (db_bof, db_dna), swept, calibrator, library, db_d2
         )
         if "complete" in plan.kinds:
             assert library is not None
@@ -358,9 +359,11 @@ def _partial_queries(
     swept: _Sweep | None,
     calibrator: Calibrator | None,
     library: np.ndarray | None = None,
+    db_d2: np.ndarray | None = None,
 ) -> list[dict[str, Any]]:
     """Cut, describe and score every partial query; one outcome record per query that worked. ``library`` is
-    how each database shape ranks the others (`_complete_ranking`), which query expansion needs."""
+    how each database shape ranks the others (`_complete_ranking`), which query expansion needs; ``db_d2`` the
+    database shapes' D2 histograms (`_distributions`), which ``partial_d2_fusion`` needs."""
     if not plan.partial:
         return []
     sources = _choose_sources([s.label for s, _ in database], plan.per_class, plan.seed)
@@ -370,7 +373,7 @@ def _partial_queries(
     ]
     with run.timed("partial queries"):
         results = run.map(query_task, tasks, "partial queries")
-    partial_d2 = _partial_distributions(run, database, [task[0] for task in tasks])
+    partial_d2 = _partial_distributions(run, database, db_d2, [task[0] for task in tasks])
     labels = np.array([s.label for s, _ in database])
     records = []
     for position, ((i, kind), levels) in enumerate(zip(jobs, results, strict=True)):
@@ -419,11 +422,13 @@ class _PartialD2:
     strengths: tuple[int, ...]
 
 
-def _partial_distributions(run: _Run, database: list[Described], jobs: list[QueryJob]) -> _PartialD2 | None:
-    """What `_partial_rows` needs for ``partial_d2_fusion`` (None without it)."""
+def _partial_distributions(
+    run: _Run, database: list[Described], own: np.ndarray | None, jobs: list[QueryJob]
+) -> _PartialD2 | None:
+    """What `_partial_rows` needs for ``partial_d2_fusion`` (None without it): ``own``, the database shapes' D2
+    histograms, beside their versions' and the queries'."""
     if run.ranking.partial_d2_fusion == 0 or not jobs:
         return None
-    own = _distributions(run, database, every=True)
     assert own is not None
     tasks = [(str(s.path), s.sha256, run.params, run.keys, run.cache) for s, _ in database]
     versions = np.stack(run.map(version_d2_task, tasks, "D2 of the versions"))
@@ -559,11 +564,11 @@ def _global_rows(
     return rows
 
 
-def _distributions(run: _Run, database: list[Described], every: bool = False) -> np.ndarray | None:
-    """The database shapes' D2 histograms (`sparseshape.distribution`) where the ranking fuses complete queries
-    with them (or ``every`` time), else None. A shape without one (no area) would leave a NaN row; the
-    evaluation's shapes all have one, so it raises instead of ranking on a partial fusion."""
-    if run.ranking.d2_fusion == 0 and not every:
+def _distributions(run: _Run, database: list[Described]) -> np.ndarray | None:
+    """The database shapes' D2 histograms (`sparseshape.distribution`) where the ranking fuses some query with
+    them, else None. A shape without one (no area) would leave a NaN row; the evaluation's shapes all have one, so
+    it raises instead of ranking on a partial fusion."""
+    if run.ranking.d2_fusion == 0 and run.ranking.partial_d2_fusion == 0:
         return None
     tasks = [(str(s.path), s.sha256, run.keys.distributions, run.cache) for s, _ in database]
     histograms = run.map(d2_task, tasks, "D2 distributions")
