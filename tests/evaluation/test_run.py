@@ -12,6 +12,8 @@ import trimesh
 
 from sparseshape import Params, describe, load_mesh
 from sparseshape import evaluation as engine
+from sparseshape.distribution import partial_d2_distances
+from sparseshape.evaluation import run as run_module
 from sparseshape.evaluation import tasks
 from sparseshape.evaluation.cache import StageKeys, cache_file, entry_key, load
 from sparseshape.evaluation.report import FORMAT
@@ -174,13 +176,27 @@ def test_complete_queries_fused_with_d2_alone_rank_as_its_distances_and_describe
     assert [q["rank"] for q in again.queries] == [q["rank"] for q in alone.queries]
 
 
-def test_partial_queries_fused_with_d2_alone_do_not_depend_on_the_dictionaries(dataset, cache):
-    """With ``partial_d2_fusion = 1`` eq. 9 weighs nothing: two runs whose dictionaries differ rank every partial
-    query alike, from one D2 histogram per query, per library shape and per library shape's version."""
+def test_partial_queries_fused_with_d2_alone_rank_by_d2_and_not_the_dictionaries(dataset, cache, monkeypatch):
+    """With ``partial_d2_fusion = 1`` eq. 9 weighs nothing: every partial query ranks as its D2 row (to the nearer
+    of each shape's own histogram and its version's) does, and two runs whose dictionaries differ rank alike, from
+    one D2 histogram per query, per library shape and per library shape's version."""
+    rows: list[np.ndarray] = []
+
+    def recorded(*args):
+        rows.append(partial_d2_distances(*args))
+        return rows[-1]
+
+    monkeypatch.setattr(run_module, "partial_d2_distances", recorded)
     params = replace(FAST, augment="holes:1")
     run = dict(kinds=("holes",), strengths=(1,), cache_dir=cache, resamples=100,
                ranking=Ranking(partial_d2_fusion=1.0))
     first = engine.run_evaluation(dataset, params, **run)
+    files = [file for file, _ in run_module.read_dataset(dataset)]
+    labels = np.array([label for _, label in run_module.read_dataset(dataset)])
+    assert len(rows) == len(first.queries) == 9
+    for query, row in zip(first.queries, rows, strict=True):  # scored in the order they are recorded
+        expected = run_module.first_hit_rank(row, labels, query["class"], exclude=files.index(query["file"]))
+        assert query["rank"]["ours"] == expected
     counts = {stage: len(list(cache.rglob(f"{stage}/*.npz")))
               for stage in ("query-distributions", "version-distributions")}
     assert counts == {"query-distributions": 9, "version-distributions": 9}
