@@ -3,7 +3,9 @@
 1. Per-stage seconds of `describe` (load+clean, Laplacian, eigenpairs, I-HKS, partial versions, K-SVD) for
    ~5k/10k/15k/30k-vertex meshes (`bench.meshes.mesh_of_size`), on one core (BLAS and numba pinned to one thread),
    under each preset: `paper` (K-SVD's fixed 1,000 iterations) and `robust` (the service's default: hole capping,
-   50 iterations, one partial version of the shape learned too).
+   50 iterations, one partial version of the shape learned too); then what the describe job computes beside it
+   (`workers.describe`: the global descriptors complete queries are fused with, the D2 histograms of the shape
+   and its version, the thumbnail), and ``job_total``, the whole job but its database and blob writes.
 2. Throughput (shapes/minute) of 1 and 2 worker processes describing a batch, with the native thread pools pinned
    to one thread per process (what `app.runtime` does) and not pinned (library defaults).
 3. `POST /v1/search` over HTTP on localhost: a ~10k-vertex query against 1,200 ready shapes inserted directly
@@ -40,12 +42,14 @@ def stage_rows(sizes: list[int], repeats: int, presets: list[str]) -> list[dict]
 
     from bench.meshes import mesh_of_size
     from sparseshape import PRESETS, describe, load_mesh
+    from workers.describe import job_extras
 
     rows = []
     with threadpool_limits(1):
         numba.set_num_threads(1)
-        for preset in presets:  # compile / load the kernels of every path (capping too)
-            describe(load_mesh(mesh_of_size(600).export(file_type="ply"), "ply"), PRESETS[preset])
+        for preset in presets:  # compile / load the kernels of every path (capping, the thumbnail's too)
+            warm = load_mesh(mesh_of_size(600).export(file_type="ply"), "ply")
+            job_extras(warm, describe(warm, PRESETS[preset]), PRESETS[preset])
         for size, preset in ((size, preset) for size in sizes for preset in presets):
             data = mesh_of_size(size).export(file_type="ply")
             runs = []
@@ -55,10 +59,11 @@ def stage_rows(sizes: list[int], repeats: int, presets: list[str]) -> list[dict]
                 load_s = time.perf_counter() - started
                 described = describe(mesh, PRESETS[preset])
                 total = time.perf_counter() - started
+                extras = job_extras(mesh, described, PRESETS[preset]).timings
                 # CPU seconds of this (single-threaded) process: what one free core would take, when other
                 # processes share the cores and stretch the wall clock
-                runs.append({"load+clean": load_s, **described.timings, "total": total,
-                             "cpu_total": time.process_time() - cpu})
+                runs.append({"load+clean": load_s, **described.timings, "total": total, **extras,
+                             "job_total": time.perf_counter() - started, "cpu_total": time.process_time() - cpu})
             row = {"preset": preset, "vertices": described.n_vertices, "n_descriptors": described.n_descriptors,
                    "ksvd_iterations": described.ksvd_iterations, "repeats": repeats}
             row.update({k: statistics.median(r[k] for r in runs) for k in runs[0]})
@@ -231,7 +236,8 @@ def main() -> None:
         return
     print(f"# bench.ingest: {result['nproc']} CPUs, load {load_start:.1f} -> {result['load_1min_end']:.1f}")
     if result["stages"]:
-        keys = ["load+clean", "laplacian", "eigenpairs", "descriptors", "versions", "ksvd", "total", "cpu_total"]
+        keys = ["load+clean", "laplacian", "eigenpairs", "descriptors", "versions", "ksvd", "total", "globals",
+                "d2", "thumbnail", "job_total", "cpu_total"]
         print(f"{'preset':>7} {'vertices':>8} {'desc':>6} {'iters':>5} " + " ".join(f"{k:>11}" for k in keys)
               + "   (median s, 1 thread)")
         for r in result["stages"]:

@@ -144,10 +144,19 @@ def global_hks(mesh: Mesh, laplacian_kind: str = "robust") -> np.ndarray:
 def global_descriptors(
     mesh: Mesh, laplacian_kind: str = "robust", vocabulary: Vocabulary | None = None
 ) -> GlobalFeatures:
-    """The mesh's bag-of-features histogram and Shape-DNA, from one eigen solve of its largest piece."""
-    values, vectors, area = _largest_spectrum(mesh, laplacian_kind)
-    histogram = bag_of_features(hks_signature(values, vectors, area), vocabulary or load_vocabulary())
-    return GlobalFeatures(histogram.astype(np.float32), shape_dna(values, area).astype(np.float32))
+    """The mesh's bag-of-features histogram and Shape-DNA, from one eigen solve of its largest piece (a second
+    solve next to `sparseshape.pipeline.describe`'s, which gives them itself where it solved the same problem:
+    `ShapeDescription.global_features`)."""
+    return global_descriptors_of(*_largest_spectrum(mesh, laplacian_kind), vocabulary)
+
+
+def global_descriptors_of(
+    eigenvalues: np.ndarray, eigenvectors: np.ndarray, area: float, vocabulary: Vocabulary | None = None
+) -> GlobalFeatures:
+    """`global_descriptors` from a spectrum already solved: the first ``N_EIGENPAIRS + 1`` eigenpairs of the
+    largest piece (the constant one first; fewer only for a piece of as few vertices) and its area."""
+    histogram = bag_of_features(hks_signature(eigenvalues, eigenvectors, area), vocabulary or load_vocabulary())
+    return GlobalFeatures(histogram.astype(np.float32), shape_dna(eigenvalues, area).astype(np.float32))
 
 
 def global_features(mesh: Mesh, laplacian_kind: str = "robust", vocabulary: Vocabulary | None = None) -> np.ndarray:

@@ -11,6 +11,8 @@ from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
 
+from sparseshape.bof import N_EIGENPAIRS as GLOBAL_EIGENPAIRS
+from sparseshape.bof import GlobalFeatures, global_descriptors_of
 from sparseshape.bridging import bridge_pieces
 from sparseshape.budget import apply_vertex_budget
 from sparseshape.capping import CAP_RINGS, FAIRINGS, cap_holes
@@ -312,6 +314,11 @@ class ShapeDescription:
     version_descriptors : ndarray of shape (n, n_times), float32, or None
         The descriptors of the shape's partial versions that K-SVD learned from beside its own (`Params.augment`;
         None without it, and from `describe_query`).
+    global_features : GlobalFeatures or None
+        The HKS bag-of-features and Shape-DNA of the largest piece (`sparseshape.bof.global_descriptors`, what a
+        complete query is fused with), from this description's own eigen solve: given where that solve was of
+        the piece as it is (no caps added, no bridges), so that the service needs no second solve; else None
+        (`sparseshape.bof.global_descriptors` solves it).
     """
 
     descriptors: np.ndarray
@@ -329,6 +336,7 @@ class ShapeDescription:
     timings: dict[str, float] = field(default_factory=dict)
     pieces: tuple[PieceInfo, ...] = ()
     version_descriptors: np.ndarray | None = None
+    global_features: GlobalFeatures | None = None
 
     @property
     def n_descriptors(self) -> int:
@@ -527,7 +535,7 @@ def _describe_connected(mesh: Mesh, params: Params, max_descriptors: int | None)
     )
     return _query_description(
         mesh, params, spectral.descriptors[kept_vertices], kept_vertices, spectral.eigenvalues,
-        int(spectral.excluded.sum()), timings, (piece,),
+        int(spectral.excluded.sum()), timings, (piece,), spectral.global_features,
     )
 
 
@@ -539,6 +547,7 @@ def _describe_pieces(
     kept: list[np.ndarray] = []
     timings: dict[str, float] = {}
     excluded = 0
+    largest: GlobalFeatures | None = None
     for rank, piece in enumerate(pieces):
         reason = unused_reason(
             piece, rank, min_share=params.min_piece_share, n_eigenpairs=params.n_eigenpairs,
@@ -559,6 +568,8 @@ def _describe_pieces(
             continue
         for stage, seconds in spectral.timings.items():
             timings[stage] = timings.get(stage, 0.0) + seconds
+        if rank == 0:
+            largest = spectral.global_features
         blocks.append(spectral.descriptors[spectral.kept_vertices])
         kept.append(piece.vertex_index[spectral.kept_vertices])
         excluded += int(spectral.excluded.sum())
@@ -580,7 +591,7 @@ def _describe_pieces(
     timings["pieces"] = split_s
     eigenvalues = infos[0].eigenvalues if infos[0].eigenvalues is not None else np.zeros(0)
     return _query_description(
-        mesh, params, descriptors, kept_vertices, eigenvalues, excluded, timings, tuple(infos)
+        mesh, params, descriptors, kept_vertices, eigenvalues, excluded, timings, tuple(infos), largest
     )
 
 
@@ -634,6 +645,7 @@ def _describe_bridged(
 def _query_description(
     mesh: Mesh, params: Params, descriptors: np.ndarray, kept_vertices: np.ndarray, eigenvalues: np.ndarray,
     boundary_excluded: int, timings: dict[str, float], pieces: tuple[PieceInfo, ...],
+    global_features: GlobalFeatures | None = None,
 ) -> ShapeDescription:
     """`describe_query`'s result, however the mesh's pieces were described: rows as float32, no dictionary."""
     return ShapeDescription(
@@ -650,6 +662,7 @@ def _query_description(
         params_version=params.version,
         timings=timings,
         pieces=pieces,
+        global_features=global_features,
     )
 
 
@@ -668,6 +681,7 @@ class _Spectral:
     kept_vertices: np.ndarray
     eigenvalues: np.ndarray
     timings: dict[str, float]
+    global_features: GlobalFeatures | None = None
 
 
 def _require_vertices(mesh: Mesh) -> None:
@@ -687,17 +701,19 @@ def _require_descriptors(n_kept: int, n_vertices: int, params: Params) -> None:
 
 def _spectral_descriptors(mesh: Mesh, params: Params) -> _Spectral:
     excluded = grow_mask(mesh.faces, mesh.boundary_vertices, rings=params.boundary_rings)
-    return _joint_spectral_descriptors(mesh.vertices, mesh.faces, mesh.n_vertices, excluded, params)
+    return _joint_spectral_descriptors(mesh.vertices, mesh.faces, mesh.n_vertices, excluded, params, globals_too=True)
 
 
 def _joint_spectral_descriptors(
     vertices: np.ndarray, faces: np.ndarray, n_rows: int, excluded: np.ndarray, params: Params,
-    timings: dict[str, float] | None = None,
+    timings: dict[str, float] | None = None, globals_too: bool = False,
 ) -> _Spectral:
     """Descriptors of the first ``n_rows`` vertices of a mesh (the rest are bridges' and never rows), with the
-    mesh's open loops capped first; ``excluded`` marks the rows near the boundary."""
+    mesh's open loops capped first; ``excluded`` marks the rows near the boundary. With ``globals_too`` (a mesh
+    of one piece, no bridges), a mesh solved as it is (nothing capped) also gets its `GlobalFeatures`."""
     timings = dict(timings or {})
-    if params.cap_holes and boundary_vertex_mask(faces, len(vertices)).any():
+    caps_added = bool(params.cap_holes and boundary_vertex_mask(faces, len(vertices)).any())
+    if caps_added:
         started = time.perf_counter()
         capped = cap_holes(vertices, faces, fairing=params.cap_fairing, rings=params.cap_rings)
         vertices, faces = capped.vertices, capped.faces
@@ -706,13 +722,32 @@ def _joint_spectral_descriptors(
     L, M = laplacian(vertices, faces, params.laplacian)
     timings["laplacian"] = time.perf_counter() - started
 
+    # the global descriptors' solve is the same problem (`sparseshape.bof.global_descriptors`, one eigenpair
+    # more), so one solve serves both: the first n_eigenpairs of it are the I-HKS's
+    with_globals = globals_too and not caps_added
+    k = max(params.n_eigenpairs, GLOBAL_EIGENPAIRS + 1) if with_globals else params.n_eigenpairs
     started = time.perf_counter()
-    eigenvalues, eigenvectors = eigenpairs(L, M, k=params.n_eigenpairs)
+    eigenvalues, eigenvectors = eigenpairs(L, M, k=k)
     timings["eigenpairs"] = time.perf_counter() - started
+    global_features = None
+    if with_globals:
+        started = time.perf_counter()
+        global_features = _global_features_or_none(eigenvalues, eigenvectors, float(M.diagonal().sum()))
+        timings["global"] = time.perf_counter() - started
+        eigenvalues, eigenvectors = eigenvalues[: params.n_eigenpairs], eigenvectors[:, : params.n_eigenpairs]
 
     started = time.perf_counter()
     # rows past n_rows belong to cap (or bridge) vertices and are never kept
     all_descriptors = local_descriptors(eigenvalues, eigenvectors[:n_rows], params)
     kept_vertices = np.flatnonzero(~excluded)
     timings["descriptors"] = time.perf_counter() - started
-    return _Spectral(all_descriptors, excluded, kept_vertices, eigenvalues, timings)
+    return _Spectral(all_descriptors, excluded, kept_vertices, eigenvalues, timings, global_features)
+
+
+def _global_features_or_none(values: np.ndarray, vectors: np.ndarray, area: float) -> GlobalFeatures | None:
+    """`global_descriptors_of` on the first ``GLOBAL_EIGENPAIRS + 1`` eigenpairs; None for a spectrum too short
+    for a Shape-DNA (a piece of very few vertices, which `global_descriptors` refuses the same way)."""
+    try:
+        return global_descriptors_of(values[: GLOBAL_EIGENPAIRS + 1], vectors[:, : GLOBAL_EIGENPAIRS + 1], area)
+    except ValueError:
+        return None

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -27,7 +28,6 @@ def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
     from sparseshape import describe, load_mesh
     from sparseshape.budget import apply_vertex_budget
     from sparseshape.covariance import log_covariance_or_none
-    from sparseshape.distribution import d2_or_none
 
     with Session(ctx.engine) as session:
         shape = session.get(Shape, job.shape_id) if job.shape_id is not None else None
@@ -46,13 +46,8 @@ def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
     if description.dictionary is None:
         raise RuntimeError("describe() returned no dictionary")
     dictionary = description.dictionary
-    started = time.perf_counter()
-    global_features = global_features_or_none(mesh, description, params)
-    bof_s = time.perf_counter() - started
-    started = time.perf_counter()
-    d2 = d2_or_none(mesh.vertices, mesh.faces) if uses_d2(params) else None
-    d2_of_version = version_d2(mesh, params)
-    d2_s = time.perf_counter() - started
+    extras = job_extras(mesh, description, params)
+    global_features, d2, d2_of_version = extras.global_features, extras.d2, extras.version_d2
 
     descriptors_key = ctx.blobs.put_arrays(
         descriptors=np.asarray(description.descriptors, dtype=np.float32),
@@ -61,14 +56,13 @@ def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
     mesh_key = ctx.blobs.put_arrays(
         vertices=np.asarray(mesh.vertices, dtype=np.float32), faces=np.asarray(mesh.faces, dtype=np.int32)
     )
-    thumbnail = render_thumbnail_or_none(mesh.vertices, mesh.faces)
-    thumbnail_key = ctx.blobs.put(thumbnail) if thumbnail else None
+    thumbnail_key = ctx.blobs.put(extras.thumbnail) if extras.thumbnail else None
 
     results = _results(description, descriptors_key, mesh_key, thumbnail_key, budgeted.simplified_from_vertices)
     if global_features is not None:
-        results.timings["bof"] = round(bof_s, 4)
+        results.timings["bof"] = round(extras.timings["globals"], 4)
     if d2 is not None:
-        results.timings["d2"] = round(d2_s, 4)
+        results.timings["d2"] = round(extras.timings["d2"], 4)
     if budgeted.simplified:
         results.timings["simplify"] = round(simplify_s, 4)
 
@@ -88,6 +82,36 @@ def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
     except LeaseLost:
         _discard_if_deleted(ctx, job, [descriptors_key, mesh_key, thumbnail_key])
         raise
+
+
+@dataclass
+class JobExtras:
+    """What the describe job computes beside `describe`, with the seconds of each (``globals``, ``d2``,
+    ``thumbnail``)."""
+
+    global_features: GlobalFeatures | None
+    d2: np.ndarray | None
+    version_d2: np.ndarray | None
+    thumbnail: bytes | None
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+def job_extras(mesh: Mesh, description: ShapeDescription, params: Params) -> JobExtras:
+    """The stored shape's global descriptors (`global_features_or_none`), its and its version's D2 histograms
+    and its thumbnail: the rest of the job's computing (`bench.ingest` times the same)."""
+    from sparseshape.distribution import d2_or_none
+
+    started = time.perf_counter()
+    global_features = global_features_or_none(mesh, description, params)
+    globals_s = time.perf_counter() - started
+    started = time.perf_counter()
+    d2 = d2_or_none(mesh.vertices, mesh.faces) if uses_d2(params) else None
+    d2_of_version = version_d2(mesh, params)
+    d2_s = time.perf_counter() - started
+    started = time.perf_counter()
+    thumbnail = render_thumbnail_or_none(mesh.vertices, mesh.faces)
+    timings = {"globals": globals_s, "d2": d2_s, "thumbnail": time.perf_counter() - started}
+    return JobExtras(global_features, d2, d2_of_version, thumbnail, timings)
 
 
 def uses_d2(params: Params) -> bool:
@@ -133,8 +157,9 @@ def global_features_or_none(mesh: Mesh, description: ShapeDescription, params: P
     whether a ranking is fused, and one stored shape without them turns the fusion off for every complete query
     (`app.services.search`), as the evaluation, which describes every library shape, never does.
 
-    A second eigen solve next to describe's (``describe`` does not return its eigenpairs). A spectrum that fails
-    here stores neither rather than failing a shape whose description succeeded.
+    Those of ``description`` where its eigen solve was of the shape as stored (`ShapeDescription.global_features`:
+    a closed shape); a shape whose holes describe capped gets a second solve of the uncapped mesh. A spectrum that
+    fails there stores neither rather than failing a shape whose description succeeded.
     """
     from sparseshape import SpectrumError
     from sparseshape.bof import global_descriptors
@@ -142,10 +167,12 @@ def global_features_or_none(mesh: Mesh, description: ShapeDescription, params: P
 
     if not PRESET_RANKINGS[params.preset].fuses(has_boundary=False):
         return None
+    if description.global_features is not None:
+        return description.global_features
     try:
         return global_descriptors(mesh, params.laplacian)
-    except SpectrumError:
-        log.warning("no global descriptors for this shape: its spectrum failed", exc_info=True)
+    except (SpectrumError, ValueError):  # ValueError: too few eigenpairs for a Shape-DNA (a shape of ~30 vertices)
+        log.warning("no global descriptors for this shape: its spectrum failed or is too short", exc_info=True)
         return None
 
 

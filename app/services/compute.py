@@ -569,18 +569,20 @@ def _query_d2(mesh: Any, query: Any, params: Any) -> Any:
 
 def _query_global_features(mesh: Any, query: Any, params: Any) -> Any:
     """The query's HKS bag-of-features and Shape-DNA when its preset fuses complete queries and it has no
-    boundary, else None (timed as ``query.timings["bof"]``; a second eigen solve, see
-    `workers.describe.global_features_or_none`)."""
+    boundary, else None: those of its description's own solve where there are (`ShapeDescription.global_features`),
+    else from a second solve (timed as ``query.timings["bof"]``; see `workers.describe.global_features_or_none`)."""
     from sparseshape import SpectrumError
     from sparseshape.bof import global_descriptors
     from sparseshape.ranking import PRESET_RANKINGS
 
     if params is None or query.boundary_vertices_excluded or not PRESET_RANKINGS[params.preset].fuses(False):
         return None
+    if query.global_features is not None:
+        return query.global_features
     started = time.perf_counter()
     try:
         features = global_descriptors(mesh, params.laplacian)
-    except SpectrumError:
+    except (SpectrumError, ValueError):  # no spectrum, or one too short for a Shape-DNA (~30 vertices)
         return None  # ranked by eq. 9 alone
     query.timings["bof"] = time.perf_counter() - started
     return features

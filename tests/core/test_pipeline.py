@@ -9,6 +9,7 @@ import pytest
 import trimesh
 
 from sparseshape import PRESETS, InvalidMeshError, Params, describe, describe_query, distance, load_mesh
+from sparseshape.bof import global_descriptors
 from sparseshape.mesh import clean_mesh
 from sparseshape.pipeline import learn_dictionary
 from sparseshape.sparse import KSVD_CODINGS, KSVD_REPLACEMENTS, ksvd
@@ -233,3 +234,26 @@ def test_preset_versions_are_pinned():
 
     assert PRESETS["paper"].version == "r1-a37016c47096"
     assert PRESETS["robust"].version == "r1-14e60978bcb1"
+
+
+def test_a_shape_described_as_it_is_gives_the_global_descriptors_of_a_second_solve():
+    """One eigen solve serves the I-HKS and the global descriptors a complete query is fused with: they are those
+    of `global_descriptors`' own solve, bit for bit, where describe solved the same problem (nothing capped)."""
+    sphere = trimesh.creation.icosphere(subdivisions=3)
+    closed = clean_mesh(sphere.vertices * [1.0, 1.3, 0.8], sphere.faces)
+    robust = PRESETS["robust"]
+    for mesh, params in ((closed, robust), (cut_sphere(), replace(robust, cap_holes=False))):
+        described = describe_query(mesh, params)
+        solved = global_descriptors(mesh, params.laplacian)
+        assert described.global_features is not None
+        np.testing.assert_array_equal(described.global_features.histogram, solved.histogram)
+        np.testing.assert_array_equal(described.global_features.shape_dna, solved.shape_dna)
+        assert described.eigenvalues.shape == (params.n_eigenpairs,)  # the I-HKS's own count
+    # capped holes, or pieces joined by bridges, are another problem than the mesh as it is: none given
+    assert describe_query(cut_sphere(), robust).global_features is None
+    two = trimesh.util.concatenate([sphere, trimesh.creation.icosphere(2).apply_translation([3.0, 0, 0])])
+    pieces = clean_mesh(two.vertices, two.faces, keep="pieces")
+    assert describe_query(pieces, robust).global_features is None  # bridged
+    apart = describe_query(pieces, replace(robust, bridge_share=None))
+    np.testing.assert_array_equal(apart.global_features.histogram, global_descriptors(pieces).histogram)
+    assert describe(closed, FAST).global_features is not None
