@@ -557,8 +557,8 @@ def _describe_pieces(
         if reason is None:
             if rank == 0:
                 _require_vertices(piece.mesh)
-            try:
-                spectral = _spectral_descriptors(piece.mesh, params)
+            try:  # the largest piece's solve also gives the global descriptors (`ShapeDescription.global_features`)
+                spectral = _spectral_descriptors(piece.mesh, params, globals_too=rank == 0)
             except SpectrumError as exc:
                 if rank == 0:  # the largest piece fails as a one-piece query would
                     raise
@@ -699,9 +699,11 @@ def _require_descriptors(n_kept: int, n_vertices: int, params: Params) -> None:
         )
 
 
-def _spectral_descriptors(mesh: Mesh, params: Params) -> _Spectral:
+def _spectral_descriptors(mesh: Mesh, params: Params, globals_too: bool = True) -> _Spectral:
     excluded = grow_mask(mesh.faces, mesh.boundary_vertices, rings=params.boundary_rings)
-    return _joint_spectral_descriptors(mesh.vertices, mesh.faces, mesh.n_vertices, excluded, params, globals_too=True)
+    return _joint_spectral_descriptors(
+        mesh.vertices, mesh.faces, mesh.n_vertices, excluded, params, globals_too=globals_too
+    )
 
 
 def _joint_spectral_descriptors(
