@@ -236,7 +236,7 @@ def main() -> None:
         return
     print(f"# bench.ingest: {result['nproc']} CPUs, load {load_start:.1f} -> {result['load_1min_end']:.1f}")
     if result["stages"]:
-        keys = ["load+clean", "laplacian", "eigenpairs", "descriptors", "versions", "ksvd", "total", "globals",
+        keys = ["load+clean", "laplacian", "eigenpairs", "global", "descriptors", "versions", "ksvd", "total", "bof",
                 "d2", "thumbnail", "job_total", "cpu_total"]
         print(f"{'preset':>7} {'vertices':>8} {'desc':>6} {'iters':>5} " + " ".join(f"{k:>11}" for k in keys)
               + "   (median s, 1 thread)")

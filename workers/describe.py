@@ -60,7 +60,7 @@ def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
 
     results = _results(description, descriptors_key, mesh_key, thumbnail_key, budgeted.simplified_from_vertices)
     if global_features is not None:
-        results.timings["bof"] = round(extras.timings["globals"], 4)
+        results.timings["bof"] = round(extras.timings["bof"], 4)
     if d2 is not None:
         results.timings["d2"] = round(extras.timings["d2"], 4)
     if budgeted.simplified:
@@ -86,8 +86,8 @@ def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
 
 @dataclass
 class JobExtras:
-    """What the describe job computes beside `describe`, with the seconds of each (``globals``, ``d2``,
-    ``thumbnail``)."""
+    """What the describe job computes beside `describe`, with the seconds of each: ``bof`` (the global
+    descriptors' second solve where describe gave none, else nothing), ``d2`` and ``thumbnail``."""
 
     global_features: GlobalFeatures | None
     d2: np.ndarray | None
@@ -103,14 +103,14 @@ def job_extras(mesh: Mesh, description: ShapeDescription, params: Params) -> Job
 
     started = time.perf_counter()
     global_features = global_features_or_none(mesh, description, params)
-    globals_s = time.perf_counter() - started
+    bof_s = time.perf_counter() - started
     started = time.perf_counter()
     d2 = d2_or_none(mesh.vertices, mesh.faces) if uses_d2(params) else None
     d2_of_version = version_d2(mesh, params)
     d2_s = time.perf_counter() - started
     started = time.perf_counter()
     thumbnail = render_thumbnail_or_none(mesh.vertices, mesh.faces)
-    timings = {"globals": globals_s, "d2": d2_s, "thumbnail": time.perf_counter() - started}
+    timings = {"bof": bof_s, "d2": d2_s, "thumbnail": time.perf_counter() - started}
     return JobExtras(global_features, d2, d2_of_version, thumbnail, timings)
 
 
