@@ -59,7 +59,7 @@ def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
     thumbnail_key = ctx.blobs.put(extras.thumbnail) if extras.thumbnail else None
 
     results = _results(description, descriptors_key, mesh_key, thumbnail_key, budgeted.simplified_from_vertices)
-    if global_features is not None:
+    if global_features is not None and description.global_features is None:  # a second solve was made
         results.timings["bof"] = round(extras.timings["bof"], 4)
     if d2 is not None:
         results.timings["d2"] = round(extras.timings["d2"], 4)
@@ -82,6 +82,10 @@ def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
     except LeaseLost:
         _discard_if_deleted(ctx, job, [descriptors_key, mesh_key, thumbnail_key])
         raise
+
+
+# a Shape-DNA is the first N_SHAPE_DNA non-zero eigenvalues: a mesh of n vertices has n - 1 of them
+MIN_FUSED_VERTICES = 32
 
 
 @dataclass
@@ -160,19 +164,27 @@ def global_features_or_none(mesh: Mesh, description: ShapeDescription, params: P
     Those of ``description`` where its eigen solve was of the shape as stored (`ShapeDescription.global_features`:
     a closed shape); a shape whose holes describe capped gets a second solve of the uncapped mesh. A spectrum that
     fails there stores neither rather than failing a shape whose description succeeded.
+
+    Raises `InvalidMeshError` for a shape of too few vertices for a Shape-DNA (`MIN_FUSED_VERTICES`): stored
+    without them it would turn the fusion off for the whole library, so it is refused with the reason instead.
     """
-    from sparseshape import SpectrumError
+    from sparseshape import InvalidMeshError, SpectrumError
     from sparseshape.bof import global_descriptors
     from sparseshape.ranking import PRESET_RANKINGS
 
     if not PRESET_RANKINGS[params.preset].fuses(has_boundary=False):
         return None
+    if mesh.n_vertices < MIN_FUSED_VERTICES:
+        raise InvalidMeshError(
+            f"the mesh has {mesh.n_vertices} vertices; the {params.preset} preset needs at least "
+            f"{MIN_FUSED_VERTICES} for the global descriptors complete queries are ranked with"
+        )
     if description.global_features is not None:
         return description.global_features
     try:
         return global_descriptors(mesh, params.laplacian)
-    except (SpectrumError, ValueError):  # ValueError: too few eigenpairs for a Shape-DNA (a shape of ~30 vertices)
-        log.warning("no global descriptors for this shape: its spectrum failed or is too short", exc_info=True)
+    except SpectrumError:
+        log.warning("no global descriptors for this shape: its spectrum failed", exc_info=True)
         return None
 
 

@@ -5,9 +5,10 @@ import pytest
 import trimesh
 
 import sparseshape.bof
-from sparseshape import PRESETS, describe
+from sparseshape import PRESETS, InvalidMeshError, describe
+from sparseshape.bof import N_SHAPE_DNA
 from sparseshape.mesh import clean_mesh
-from workers.describe import global_features_or_none
+from workers.describe import MIN_FUSED_VERTICES, global_features_or_none
 
 FAST = PRESETS["robust"]
 
@@ -41,9 +42,13 @@ def test_a_capped_shape_gets_a_second_solve_of_itself_uncapped(monkeypatch):
         global_features_or_none(mesh, description, FAST)
 
 
-def test_a_shape_too_small_for_a_shape_dna_is_stored_without_global_descriptors():
-    sphere = trimesh.creation.uv_sphere(count=[4, 6])  # 26 vertices: 25 eigenpairs, a Shape-DNA needs 31
+def test_a_shape_too_small_for_a_shape_dna_is_refused_with_the_reason():
+    """Stored without global descriptors it would turn the fusion off for every complete query of the library."""
+    assert MIN_FUSED_VERTICES == N_SHAPE_DNA + 2  # a Shape-DNA needs N_SHAPE_DNA non-zero eigenvalues
+    sphere = trimesh.creation.uv_sphere(count=[4, 6])  # 26 vertices: 25 non-zero eigenvalues
     mesh = clean_mesh(sphere.vertices, sphere.faces)
     description = describe(mesh, FAST)
     assert mesh.n_vertices == 26 and description.global_features is None
-    assert global_features_or_none(mesh, description, FAST) is None  # not a failed job
+    with pytest.raises(InvalidMeshError, match="26 vertices; the robust preset needs at least 32"):
+        global_features_or_none(mesh, description, FAST)
+    assert global_features_or_none(mesh, description, PRESETS["paper"]) is None  # a preset that does not fuse
