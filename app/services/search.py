@@ -105,10 +105,9 @@ def search_upload(
     explained = None
     if isinstance(explain, int) and explain_dictionary is not None:
         explained = _explain(services, described, explain, explain_dictionary)
+    own = QueryGlobals(described.bof, described.shape_dna, described.covariance, described.d2)
     result = _rank(
-        services, candidates, distances, described.describe_s, score_s, top_k, described.info, started,
-        query_bof=described.bof, query_dna=described.shape_dna, query_covariance=described.covariance,
-        query_d2=described.d2,
+        services, candidates, distances, described.describe_s, score_s, top_k, described.info, started, own=own
     )
     if explain == EXPLAIN_TOP and result.matches:  # the best match is known only now
         best = result.matches[0].shape_id
@@ -148,15 +147,12 @@ def search_similar(
     candidates = snapshot.select(label=label or None)
     # top_k + 1: the shape itself is among the candidates and is dropped in _rank
     distances, score_s = _score(services, snapshot, candidates, descriptors, top_k + 1, label or None, complete)
-    own = snapshot.position(shape_id)  # its stored histogram, also when another label leaves it out
-    query_bof = snapshot.bof[own] if complete and own is not None else None
-    query_dna = snapshot.shape_dna[own] if complete and own is not None else None
-    query_covariance = snapshot.covariance[own] if own is not None else None  # partial queries fuse it too
-    query_d2 = snapshot.d2[own] if own is not None else None  # partial queries fuse it too
-    return _rank(
-        services, candidates, distances, 0.0, score_s, top_k, info, started, exclude_id=shape_id,
-        query_bof=query_bof, query_dna=query_dna, query_covariance=query_covariance, query_d2=query_d2,
-    )
+    at = snapshot.position(shape_id)  # its stored histogram, also when another label leaves it out
+    own = QueryGlobals()
+    if at is not None:  # the covariance and D2 for partial queries too
+        own = QueryGlobals(snapshot.bof[at] if complete else None, snapshot.shape_dna[at] if complete else None,
+                           snapshot.covariance[at], snapshot.d2[at])
+    return _rank(services, candidates, distances, 0.0, score_s, top_k, info, started, exclude_id=shape_id, own=own)
 
 
 def explain_kept_query(services: Services, *, handle: str, shape_id: int) -> Explanation:
@@ -215,6 +211,17 @@ def _explain(services: Services, described: DescribedQuery, shape_id: int, dicti
     return Explanation(shape_id, described.vertices, described.faces, vertex_error)
 
 
+@dataclass(frozen=True)
+class QueryGlobals:
+    """A query's own global descriptors, what `_ranking_scores` fuses eq. 9 with; each None where it has none
+    (the bag-of-features and Shape-DNA of a query with a boundary, a shape stored before one existed)."""
+
+    bof: np.ndarray | None = None
+    shape_dna: np.ndarray | None = None
+    covariance: np.ndarray | None = None
+    d2: np.ndarray | None = None
+
+
 def _rank(
     services: Services,
     candidates: IndexSnapshot,
@@ -225,19 +232,14 @@ def _rank(
     query: QueryInfo,
     started: float,
     exclude_id: int | None = None,
-    query_bof: np.ndarray | None = None,
-    query_dna: np.ndarray | None = None,
-    query_covariance: np.ndarray | None = None,
-    query_d2: np.ndarray | None = None,
+    own: QueryGlobals | None = None,
 ) -> SearchResult:
     # a shape deleted while the query was computed must not come back (positions only: no copy of the index)
     eligible = np.isin(candidates.ids, services.index.snapshot().ids)
     if exclude_id is not None:
         eligible &= candidates.ids != exclude_id
     positions = np.flatnonzero(eligible)
-    scores, ranking, reason = _ranking_scores(
-        services, candidates, distances, positions, query, query_bof, query_dna, query_covariance, query_d2
-    )
+    scores, ranking, reason = _ranking_scores(services, candidates, distances, positions, query, own or QueryGlobals())
     order = positions[similarity.top_k(scores[positions], candidates.ids[positions], k)]
     if not np.isfinite(distances[order]).all():  # coarse-to-fine left too few candidates: shapes deleted meanwhile
         raise ServiceUnavailable("the library changed while the query was scored; search again")
@@ -285,10 +287,7 @@ def _ranking_scores(
     distances: np.ndarray,
     positions: np.ndarray,
     query: QueryInfo,
-    query_bof: np.ndarray | None,
-    query_dna: np.ndarray | None = None,
-    query_covariance: np.ndarray | None = None,
-    query_d2: np.ndarray | None = None,
+    own: QueryGlobals,
 ) -> tuple[np.ndarray, str, str | None]:
     """What ``positions`` are ranked by: eq. 9 (``"raw"``), or for a complete query under a preset that fuses,
     ``fuse(eq. 9, L1 bag-of-features distance, fusion, also=[(Shape-DNA distance, dna_fusion), (covariance
@@ -299,6 +298,7 @@ def _ranking_scores(
     reason, when the preset fuses but this query is ranked raw or without one of them. A query with a boundary:
     `_partial_scores`."""
     ranking = PRESET_RANKINGS[services.params.preset]
+    query_bof, query_dna, query_covariance, query_d2 = own.bof, own.shape_dna, own.covariance, own.d2
     if query.boundary_vertices_excluded != 0:
         return _partial_scores(ranking, candidates, distances, positions, query_covariance, query_d2)
     if ranking.fusion == 0:

@@ -166,7 +166,7 @@ def test_shape_dna_and_the_covariance_decide_between_candidates_that_eq9_and_the
     from types import SimpleNamespace
 
     from app.services.queries import QueryInfo
-    from app.services.search import _ranking_scores
+    from app.services.search import QueryGlobals, _ranking_scores
     from app.store.index import IndexSnapshot
 
     n = 3
@@ -187,8 +187,8 @@ def test_shape_dna_and_the_covariance_decide_between_candidates_that_eq9_and_the
     own_cov = np.zeros(covariance_length(10), np.float32)
 
     def rank(query_covariance=own_cov):
-        return _ranking_scores(services, candidates, distances, np.arange(n), query, histograms[0], weyl,
-                               query_covariance, candidates.d2[0])
+        own = QueryGlobals(histograms[0], weyl, query_covariance, candidates.d2[0])
+        return _ranking_scores(services, candidates, distances, np.arange(n), query, own)
 
     scores, ranking, reason = rank()
     assert ranking == "fused" and reason is None
@@ -212,7 +212,7 @@ def test_a_partial_query_is_fused_with_the_nearer_of_each_candidates_own_and_ver
     from types import SimpleNamespace
 
     from app.services.queries import QueryInfo
-    from app.services.search import _ranking_scores
+    from app.services.search import QueryGlobals, _ranking_scores
     from app.store.index import IndexSnapshot
 
     n, length = 3, covariance_length(10)
@@ -232,8 +232,8 @@ def test_a_partial_query_is_fused_with_the_nearer_of_each_candidates_own_and_ver
     query_d2 = np.full(N_BINS, 7, np.uint8)  # every candidate's: D2 ties them
 
     def rank(query_covariance=np.zeros(length, np.float32), d2=query_d2):
-        return _ranking_scores(services, candidates, distances, np.arange(n), query, None, None, query_covariance,
-                               d2)
+        return _ranking_scores(services, candidates, distances, np.arange(n), query,
+                               QueryGlobals(covariance=query_covariance, d2=d2))
 
     scores, ranking, reason = rank()
     assert ranking == "fused" and reason is None and int(np.argmin(scores)) == 0
