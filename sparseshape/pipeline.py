@@ -7,6 +7,7 @@ import hashlib
 import json
 import time
 import warnings
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
@@ -314,6 +315,9 @@ class ShapeDescription:
     version_descriptors : ndarray of shape (n, n_times), float32, or None
         The descriptors of the shape's partial versions that K-SVD learned from beside its own (`Params.augment`;
         None without it, and from `describe_query`).
+    version_meshes : tuple of Mesh
+        The partial versions themselves (`partial_versions`; empty without ``Params.augment`` and from
+        `describe_query`), for what else is taken of them (the service's D2 of the version) without a second cut.
     global_features : GlobalFeatures or None
         The HKS bag-of-features and Shape-DNA of the largest piece (`sparseshape.bof.global_descriptors`, what a
         complete query is fused with), from this description's own eigen solve: given where that solve was of
@@ -336,6 +340,7 @@ class ShapeDescription:
     timings: dict[str, float] = field(default_factory=dict)
     pieces: tuple[PieceInfo, ...] = ()
     version_descriptors: np.ndarray | None = None
+    version_meshes: tuple[Mesh, ...] = ()
     global_features: GlobalFeatures | None = None
 
     @property
@@ -375,9 +380,11 @@ def describe(mesh: Mesh, params: Params | None = None) -> ShapeDescription:
     query = describe_query(mesh, params)
     timings = dict(query.timings)
     training, versions = query.descriptors, None
+    version_meshes: tuple[Mesh, ...] = ()
     if params.augment is not None:
         started = time.perf_counter()
-        versions = version_descriptors(mesh, params)
+        version_meshes = tuple(partial_versions(mesh, params))
+        versions = _version_rows(version_meshes, params)
         training = training_descriptors(training, versions, params)
         timings["versions"] = time.perf_counter() - started
     started = time.perf_counter()
@@ -390,6 +397,7 @@ def describe(mesh: Mesh, params: Params | None = None) -> ShapeDescription:
         ksvd_iterations=int(learned.n_iter),
         timings=timings,
         version_descriptors=versions,
+        version_meshes=version_meshes,
     )
 
 
@@ -430,8 +438,12 @@ def version_descriptors(mesh: Mesh, params: Params, draw: int = 0) -> np.ndarray
     """The descriptors of `partial_versions` (``draw`` as there), each described as a query is
     (`describe_query`), stacked ``(n, params.descriptor_size)`` float32; a version whose description fails adds
     none."""
+    return _version_rows(partial_versions(mesh, params, draw), params)
+
+
+def _version_rows(versions: Sequence[Mesh], params: Params) -> np.ndarray:
     stacked = [np.zeros((0, params.descriptor_size), dtype=np.float32)]
-    for version in partial_versions(mesh, params, draw):
+    for version in versions:
         try:
             stacked.append(describe_query(version, params).descriptors)
         except ShapeError:

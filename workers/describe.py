@@ -110,7 +110,7 @@ def job_extras(mesh: Mesh, description: ShapeDescription, params: Params) -> Job
     bof_s = time.perf_counter() - started
     started = time.perf_counter()
     d2 = d2_or_none(mesh.vertices, mesh.faces) if uses_d2(params) else None
-    d2_of_version = version_d2(mesh, params)
+    d2_of_version = version_d2(mesh, params, description)
     d2_s = time.perf_counter() - started
     started = time.perf_counter()
     thumbnail = render_thumbnail_or_none(mesh.vertices, mesh.faces)
@@ -127,19 +127,20 @@ def uses_d2(params: Params) -> bool:
     return ranking.d2_fusion > 0 or ranking.partial_d2_fusion > 0
 
 
-def version_d2(mesh: Mesh, params: Params) -> np.ndarray | None:
+def version_d2(mesh: Mesh, params: Params, description: ShapeDescription | None = None) -> np.ndarray | None:
     """The D2 histogram of the shape's partial version (the first of `sparseshape.pipeline.partial_versions`, the
     one its dictionary learned from: the same mesh gives the same version), which a partial query is also compared
     with; an empty array for a shape without one (as `version_covariance`); None when the preset's ranking does
-    not fuse partial queries with D2. The version is cut again (about 0.13 s at 10,000 vertices): `describe` does
-    not return it."""
+    not fuse partial queries with D2. The version ``description`` cut (`ShapeDescription.version_meshes`), or
+    without one cut again (about 0.13 s at 10,000 vertices)."""
     from sparseshape.distribution import d2_or_none
     from sparseshape.pipeline import partial_versions
     from sparseshape.ranking import PRESET_RANKINGS
 
     if PRESET_RANKINGS[params.preset].partial_d2_fusion == 0:
         return None
-    versions = partial_versions(mesh, params)
+    cut = description.version_meshes if description is not None else ()
+    versions = list(cut) if cut else partial_versions(mesh, params)
     histogram = d2_or_none(versions[0].vertices, versions[0].faces) if versions else None
     return np.zeros(0, dtype=np.uint8) if histogram is None else histogram
 

@@ -1,4 +1,4 @@
-"""The describe job's global descriptors (what complete queries are fused with): one eigen solve for a closed shape."""
+"""The describe job beside `describe`: global descriptors from its own eigen solve, the version it cut."""
 
 import numpy as np
 import pytest
@@ -52,3 +52,24 @@ def test_a_shape_too_small_for_a_shape_dna_is_refused_with_the_reason():
     with pytest.raises(InvalidMeshError, match="26 vertices; the robust preset needs at least 32"):
         global_features_or_none(mesh, description, FAST)
     assert global_features_or_none(mesh, description, PRESETS["paper"]) is None  # a preset that does not fuse
+
+
+def test_the_version_s_d2_comes_from_the_version_describe_cut(monkeypatch):
+    """The job takes the D2 of the version its dictionary learned from without cutting it again."""
+    import sparseshape.pipeline
+    from sparseshape.pipeline import version_descriptors
+    from workers.describe import version_d2
+
+    sphere = trimesh.creation.icosphere(subdivisions=3)
+    mesh = clean_mesh(sphere.vertices * [1.0, 1.2, 0.9], sphere.faces)
+    description = describe(mesh, FAST)
+    assert len(description.version_meshes) == 1
+    np.testing.assert_array_equal(description.version_descriptors, version_descriptors(mesh, FAST))
+    cut_again = version_d2(mesh, FAST)
+    assert cut_again.shape == (32,)
+
+    def no_second_cut(*args, **kwargs):
+        raise AssertionError("the version was cut again")
+
+    monkeypatch.setattr(sparseshape.pipeline, "partial_versions", no_second_cut)
+    np.testing.assert_array_equal(version_d2(mesh, FAST, description), cut_again)
