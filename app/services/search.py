@@ -304,7 +304,9 @@ def _ranking_scores(
     if ranking.fusion == 0:
         return distances, "raw", None
     if query_bof is None or not np.isfinite(query_bof).all():
-        return distances, "raw", "no bag-of-features for the query"
+        # a query too small for a Shape-DNA (workers.describe.MIN_FUSED_VERTICES), or whose spectrum failed
+        return distances, "raw", (f"no global descriptors for the query ({query.vertices} vertices; a Shape-DNA "
+                                  "needs about 32, and a spectrum that solves): ranked by eq. 9 alone")
     scored = positions[np.isfinite(distances[positions])]
     if scored.size == 0:
         return distances, "raw", None

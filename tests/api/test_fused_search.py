@@ -203,6 +203,8 @@ def test_shape_dna_and_the_covariance_decide_between_candidates_that_eq9_and_the
     candidates.d2[2] = 0  # candidate 2 stored before D2: fused without it, and said so
     _, ranking, reason = rank()
     assert ranking == "fused" and "D2" in reason
+    too_small = _ranking_scores(services, candidates, distances, np.arange(n), query, QueryGlobals())
+    assert too_small[1] == "raw" and "10 vertices" in too_small[2]  # a query without a Shape-DNA says why
 
 
 def test_a_partial_query_is_fused_with_the_nearer_of_each_candidates_own_and_version_covariance():

@@ -52,8 +52,10 @@ def test_two_spheres_give_both_blocks_each_as_described_alone(params):
     assert [p.area_share for p in query.pieces] == pytest.approx([1 / 1.64, 0.64 / 1.64], rel=1e-3)
     for block, part, piece in zip(blocks(query), (big, small), query.pieces, strict=True):
         single = alone(part, params)
-        assert block.tobytes() == single.descriptors.tobytes()
-        assert piece.eigenvalues.tobytes() == single.eigenvalues.tobytes()  # its own spectrum, so its own times
+        # its own spectrum, so its own times: equal to the solver's precision, not bit for bit, since a piece alone
+        # solves one eigenpair more for the global descriptors and a later piece of a query does not
+        np.testing.assert_allclose(piece.eigenvalues, single.eigenvalues, rtol=1e-9, atol=0)
+        np.testing.assert_allclose(block, single.descriptors, rtol=1e-5, atol=1e-7)
     assert query.eigenvalues.tobytes() == query.pieces[0].eigenvalues.tobytes()
     assert query.n_vertices == mesh.n_vertices == 2 * 642 and query.components_removed == 0
     # kept_vertices index the whole cleaned mesh: the big sphere's descriptors sit on its vertices
