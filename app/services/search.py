@@ -23,7 +23,7 @@ from app.store.index import IndexSnapshot
 from app.store.models import Shape, ShapeStatus
 from app.store.repositories import ShapeRepository
 from sparseshape import similarity
-from sparseshape.bof import l1_distances, shape_dna_distances
+from sparseshape.bof import N_SHAPE_DNA, l1_distances, shape_dna_distances
 from sparseshape.covariance import covariance_distances, partial_distances
 from sparseshape.distribution import d2_distances, partial_d2_distances
 from sparseshape.ranking import PRESET_RANKINGS, Ranking, fuse, without
@@ -304,9 +304,11 @@ def _ranking_scores(
     if ranking.fusion == 0:
         return distances, "raw", None
     if query_bof is None or not np.isfinite(query_bof).all():
-        # a query too small for a Shape-DNA (workers.describe.MIN_FUSED_VERTICES), or whose spectrum failed
-        return distances, "raw", (f"no global descriptors for the query ({query.vertices} vertices; a Shape-DNA "
-                                  "needs about 32, and a spectrum that solves): ranked by eq. 9 alone")
+        # a Shape-DNA needs N_SHAPE_DNA non-zero eigenvalues (workers.describe.MIN_FUSED_VERTICES)
+        floor = N_SHAPE_DNA + 2
+        why = (f"it has {query.vertices} vertices, fewer than the {floor} a Shape-DNA needs"
+               if query.vertices < floor else "its spectrum for them could not be solved")
+        return distances, "raw", f"no global descriptors for the query ({why}): ranked by eq. 9 alone"
     scored = positions[np.isfinite(distances[positions])]
     if scored.size == 0:
         return distances, "raw", None

@@ -204,7 +204,7 @@ def test_shape_dna_and_the_covariance_decide_between_candidates_that_eq9_and_the
     _, ranking, reason = rank()
     assert ranking == "fused" and "D2" in reason
     too_small = _ranking_scores(services, candidates, distances, np.arange(n), query, QueryGlobals())
-    assert too_small[1] == "raw" and "10 vertices" in too_small[2]  # a query without a Shape-DNA says why
+    assert too_small[1] == "raw" and "10 vertices, fewer than the 32" in too_small[2]  # it says why
 
 
 def test_a_partial_query_is_fused_with_the_nearer_of_each_candidates_own_and_version_covariance():
