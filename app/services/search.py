@@ -306,8 +306,12 @@ def _ranking_scores(
     if query_bof is None or not np.isfinite(query_bof).all():
         # a Shape-DNA needs N_SHAPE_DNA non-zero eigenvalues (workers.describe.MIN_FUSED_VERTICES)
         floor = N_SHAPE_DNA + 2
-        why = (f"it has {query.vertices} vertices, fewer than the {floor} a Shape-DNA needs"
-               if query.vertices < floor else "its spectrum for them could not be solved")
+        if query.shape_id is not None:  # /similar: the stored shape's own, absent since before they existed
+            why = "the shape was stored without them: `sparseshape reindex` adds them"
+        elif query.vertices is not None and query.vertices < floor:
+            why = f"it has {query.vertices} vertices, fewer than the {floor} a Shape-DNA needs"
+        else:
+            why = "its spectrum could not be solved"
         return distances, "raw", f"no global descriptors for the query ({why}): ranked by eq. 9 alone"
     scored = positions[np.isfinite(distances[positions])]
     if scored.size == 0:

@@ -205,6 +205,9 @@ def test_shape_dna_and_the_covariance_decide_between_candidates_that_eq9_and_the
     assert ranking == "fused" and "D2" in reason
     too_small = _ranking_scores(services, candidates, distances, np.arange(n), query, QueryGlobals())
     assert too_small[1] == "raw" and "10 vertices, fewer than the 32" in too_small[2]  # it says why
+    stored = query.model_copy(update={"shape_id": 7})  # /similar of a shape stored before they existed
+    without_own = _ranking_scores(services, candidates, distances, np.arange(n), stored, QueryGlobals())
+    assert without_own[1] == "raw" and "reindex" in without_own[2]
 
 
 def test_a_partial_query_is_fused_with_the_nearer_of_each_candidates_own_and_version_covariance():
