@@ -12,7 +12,7 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     SPARSESHAPE_DATA_DIR=/data \
     NUMBA_CACHE_DIR=/tmp/numba
 WORKDIR /app
-COPY pyproject.toml setup.cfg README.md* ./
+COPY pyproject.toml README.md* ./
 COPY sparseshape ./sparseshape
 COPY sparseshape_client ./sparseshape_client
 COPY app ./app

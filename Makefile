@@ -16,12 +16,12 @@ $(PY):
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 
-# Editable installs put the checkout on sys.path (setup.cfg: editable_wheel mode = compat).
-$(RUNTIME): pyproject.toml setup.cfg | $(PY)
+# Editable installs put the checkout on sys.path (pyproject.toml: [tool.setuptools] package-dir).
+$(RUNTIME): pyproject.toml | $(PY)
 	$(PY) -m pip install -q -e .
 	touch $@
 
-$(DEV): pyproject.toml setup.cfg | $(PY)
+$(DEV): pyproject.toml | $(PY)
 	$(PY) -m pip install -q -e '.[test,bench,ray]'
 	touch $@ $(RUNTIME)
 
