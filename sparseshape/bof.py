@@ -33,6 +33,9 @@ HKS_TIMES = 0.006 * 2.0 ** np.arange(6)
 N_EIGENPAIRS = 100
 N_WORDS = 64
 N_SHAPE_DNA = 30
+# the fewest vertices with a Shape-DNA: a mesh of n vertices has n - 1 non-zero eigenvalues, and the solver takes
+# fewer eigenpairs than vertices
+MIN_SHAPE_DNA_VERTICES = N_SHAPE_DNA + 2
 VOCABULARY_FILE = "hks_vocabulary.npz"
 VOCABULARY_SEED = 0
 

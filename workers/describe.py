@@ -84,10 +84,6 @@ def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
         raise
 
 
-# a Shape-DNA is the first N_SHAPE_DNA non-zero eigenvalues: a mesh of n vertices has n - 1 of them
-MIN_FUSED_VERTICES = 32
-
-
 @dataclass
 class JobExtras:
     """What the describe job computes beside `describe`, with the seconds of each: ``bof`` (the global
@@ -166,19 +162,20 @@ def global_features_or_none(mesh: Mesh, description: ShapeDescription, params: P
     a closed shape); a shape whose holes describe capped gets a second solve of the uncapped mesh. A spectrum that
     fails there stores neither rather than failing a shape whose description succeeded.
 
-    Raises `InvalidMeshError` for a shape of too few vertices for a Shape-DNA (`MIN_FUSED_VERTICES`): stored
-    without them it would turn the fusion off for the whole library, so it is refused with the reason instead.
+    Raises `InvalidMeshError` for a shape of too few vertices for a Shape-DNA
+    (`sparseshape.bof.MIN_SHAPE_DNA_VERTICES`): stored without them it would turn the fusion off for the whole
+    library, so it is refused with the reason instead.
     """
     from sparseshape import InvalidMeshError, SpectrumError
-    from sparseshape.bof import global_descriptors
+    from sparseshape.bof import MIN_SHAPE_DNA_VERTICES, global_descriptors
     from sparseshape.ranking import PRESET_RANKINGS
 
     if not PRESET_RANKINGS[params.preset].fuses(has_boundary=False):
         return None
-    if mesh.n_vertices < MIN_FUSED_VERTICES:
+    if mesh.n_vertices < MIN_SHAPE_DNA_VERTICES:
         raise InvalidMeshError(
             f"the mesh has {mesh.n_vertices} vertices; the {params.preset} preset needs at least "
-            f"{MIN_FUSED_VERTICES} for the global descriptors complete queries are ranked with"
+            f"{MIN_SHAPE_DNA_VERTICES} for the global descriptors complete queries are ranked with"
         )
     if description.global_features is not None:
         return description.global_features

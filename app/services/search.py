@@ -23,7 +23,7 @@ from app.store.index import IndexSnapshot
 from app.store.models import Shape, ShapeStatus
 from app.store.repositories import ShapeRepository
 from sparseshape import similarity
-from sparseshape.bof import N_SHAPE_DNA, l1_distances, shape_dna_distances
+from sparseshape.bof import MIN_SHAPE_DNA_VERTICES, l1_distances, shape_dna_distances
 from sparseshape.covariance import covariance_distances, partial_distances
 from sparseshape.distribution import d2_distances, partial_d2_distances
 from sparseshape.ranking import PRESET_RANKINGS, Ranking, fuse, without
@@ -304,8 +304,7 @@ def _ranking_scores(
     if ranking.fusion == 0:
         return distances, "raw", None
     if query_bof is None or not np.isfinite(query_bof).all():
-        # a Shape-DNA needs N_SHAPE_DNA non-zero eigenvalues (workers.describe.MIN_FUSED_VERTICES)
-        floor = N_SHAPE_DNA + 2
+        floor = MIN_SHAPE_DNA_VERTICES
         if query.shape_id is not None:  # /similar: the stored shape's own, absent since before they existed
             why = "the shape was stored without them: `sparseshape reindex` adds them"
         elif query.vertices is not None and query.vertices < floor:

@@ -6,9 +6,9 @@ import trimesh
 
 import sparseshape.bof
 from sparseshape import PRESETS, InvalidMeshError, describe
-from sparseshape.bof import N_SHAPE_DNA
+from sparseshape.bof import MIN_SHAPE_DNA_VERTICES, N_SHAPE_DNA
 from sparseshape.mesh import clean_mesh
-from workers.describe import MIN_FUSED_VERTICES, global_features_or_none
+from workers.describe import global_features_or_none
 
 FAST = PRESETS["robust"]
 
@@ -44,7 +44,11 @@ def test_a_capped_shape_gets_a_second_solve_of_itself_uncapped(monkeypatch):
 
 def test_a_shape_too_small_for_a_shape_dna_is_refused_with_the_reason():
     """Stored without global descriptors it would turn the fusion off for every complete query of the library."""
-    assert MIN_FUSED_VERTICES == N_SHAPE_DNA + 2  # a Shape-DNA needs N_SHAPE_DNA non-zero eigenvalues
+    assert MIN_SHAPE_DNA_VERTICES == N_SHAPE_DNA + 2  # a Shape-DNA needs N_SHAPE_DNA non-zero eigenvalues
+    cylinder = trimesh.creation.cylinder(0.5, 1.0, sections=15)  # 32 vertices: at the floor, it has one
+    at_floor = clean_mesh(cylinder.vertices, cylinder.faces)
+    assert at_floor.n_vertices == MIN_SHAPE_DNA_VERTICES
+    assert global_features_or_none(at_floor, describe(at_floor, FAST), FAST).shape_dna.shape == (N_SHAPE_DNA,)
     sphere = trimesh.creation.uv_sphere(count=[4, 6])  # 26 vertices: 25 non-zero eigenvalues
     mesh = clean_mesh(sphere.vertices, sphere.faces)
     description = describe(mesh, FAST)
