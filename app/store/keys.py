@@ -51,12 +51,17 @@ class ApiKeyRepository:
         return row, f"{PREFIX}_{key_id}_{secret}"
 
     def find(self, ident: str) -> ApiKey | None:
-        """By numeric id, key id, or a whole key."""
-        if ident.isdigit():
-            return self.session.get(ApiKey, int(ident))
+        """By key id, whole key, or numeric row id.
+
+        The key id comes first: it is 8 hex digits, so about one in 43 is all decimal digits and would
+        otherwise be read as a row id (``keys revoke 97242190`` found nothing).
+        """
         parts = split_key(ident)
         key_id = parts[0] if parts else ident
-        return self.session.scalars(select(ApiKey).where(ApiKey.key_id == key_id)).first()
+        row = self.session.scalars(select(ApiKey).where(ApiKey.key_id == key_id)).first()
+        if row is None and ident.isdigit():
+            row = self.session.get(ApiKey, int(ident))
+        return row
 
     def revoke(self, row: ApiKey) -> None:
         if row.revoked_at is None:
