@@ -17,6 +17,11 @@ Trimming. A partial query's descriptors near its cut or holes are the least like
 the band excluded around the boundary. ``trim < 1`` averages only that share of a query's descriptors, the ones
 the candidate's dictionary reconstructs best: a partial match, "the query is a part of this shape".
 
+Diffusion. A library whose classes are clusters lets a query reach the shapes near its nearest ones: its
+ranking re-ranked by a walk over the library's neighbour graph (`diffused`, `library_graph`), a transductive
+lever of the retrieval literature. It needs each library shape's neighbours, which the service does not store, so
+it is an evaluation option only (docs/evaluation.md, "Diffusion over the library's neighbour graph").
+
 Each applies to queries with a boundary (partial) or without (complete) as `Ranking.scope` / by definition says;
 which descriptors or distances a caller passes decides nothing else.
 """
@@ -84,6 +89,15 @@ class Ranking:
         from its ``expansion`` nearest candidates; 0: off.
     expansion_weight : float in [0, 1)
         The library rankings' share of the blend.
+    diffusion : int
+        Diffusion over the library's neighbour graph (`diffused`) for queries without a boundary: each library
+        shape linked to its ``diffusion`` nearest, the query's mass spread from its ``diffusion`` nearest; 0: off.
+    diffusion_partial : bool
+        Diffuse queries with a boundary too.
+    diffusion_alpha : float in [0, 1)
+        How much of the mass moves on at each step (the rest returns to the query's nearest).
+    diffusion_blend : float in [0, 1]
+        The share of the query's own ranking in the result; the diffused ranking has the rest.
     symmetric : bool
         Rank a complete query (no boundary) by the mean of both directions of eq. 9: the query's descriptors
         under the candidate's dictionary and the candidate's descriptors under the query's (`symmetrised`). A hub
@@ -107,6 +121,10 @@ class Ranking:
     partial_covariance_fusion: float = 0.0
     partial_d2_fusion: float = 0.0
     d2_fusion: float = 0.0
+    diffusion: int = 0
+    diffusion_partial: bool = False
+    diffusion_alpha: float = 0.5
+    diffusion_blend: float = 0.5
 
     def __post_init__(self) -> None:
         if self.fusion_scale not in FUSION_SCALES:
@@ -149,6 +167,12 @@ class Ranking:
             raise ValueError(f"expansion must be >= 0 (0: off); got {self.expansion}")
         if not 0 <= self.expansion_weight < 1:
             raise ValueError(f"expansion_weight must be in [0, 1); got {self.expansion_weight}")
+        if self.diffusion < 0:
+            raise ValueError(f"diffusion must be >= 0 (0: off); got {self.diffusion}")
+        if not 0 <= self.diffusion_alpha < 1:
+            raise ValueError(f"diffusion_alpha must be in [0, 1); got {self.diffusion_alpha}")
+        if not 0 <= self.diffusion_blend <= 1:
+            raise ValueError(f"diffusion_blend must be in [0, 1]; got {self.diffusion_blend}")
 
     def calibrates(self, has_boundary: bool) -> bool:
         """Whether a query with (or without) a boundary is ranked by calibrated distances."""
@@ -306,6 +330,93 @@ def expanded(
         blended[exclude] = distances[exclude]
     return blended
 
+
+
+def neighbour_affinities(distances: np.ndarray, k: int, exclude: np.ndarray | None = None) -> np.ndarray:
+    """Gaussian affinities of a row's ``k`` nearest candidates, zero elsewhere: ``exp(-((d - d_1) / (d_k -
+    d_1))^2)``, with ``d_1`` and ``d_k`` the nearest and the k-th nearest distance, so any affine rescaling of
+    the row gives the same affinities. ``exclude``: a boolean mask of candidates that are never neighbours."""
+    usable = np.isfinite(distances)
+    if exclude is not None:
+        usable &= ~exclude
+    candidates = np.flatnonzero(usable)
+    affinities = np.zeros(distances.shape, dtype=np.float64)
+    if candidates.size == 0 or k == 0:
+        return affinities
+    nearest = candidates[np.argsort(distances[candidates], kind="stable")[:k]]
+    offsets = distances[nearest] - distances[nearest[0]]
+    width = offsets[-1] if offsets[-1] > 0 else 1.0
+    affinities[nearest] = np.exp(-((offsets / width) ** 2))
+    return affinities
+
+
+def library_graph(library: np.ndarray, k: int, exclude: int | None = None) -> np.ndarray:
+    """The library's symmetric neighbour graph: row t holds `neighbour_affinities` of ``library[t]`` (t itself
+    and ``exclude`` never among them), averaged with its transpose, each shape linked to itself with weight 1;
+    ``exclude``'s row and column are zero (a query's source is not in its library)."""
+    n = len(library)
+    never = np.zeros(n, dtype=bool)
+    if exclude is not None:
+        never[exclude] = True
+    graph = np.zeros((n, n))
+    for t in range(n):
+        if t == exclude:
+            continue
+        never[t] = True
+        graph[t] = neighbour_affinities(np.asarray(library[t], dtype=np.float64), k, never)
+        never[t] = t == exclude
+    graph = (graph + graph.T) / 2
+    graph[np.arange(n), np.arange(n)] = 1.0
+    if exclude is not None:
+        graph[exclude, exclude] = 0.0
+    return graph
+
+
+def diffused(
+    distances: np.ndarray,
+    graph: np.ndarray,
+    k: int,
+    alpha: float = 0.5,
+    blend: float = 0.5,
+    exclude: int | None = None,
+    steps: int = 30,
+) -> np.ndarray:
+    """A query's ranking re-ranked by diffusion over the library's neighbour graph (`library_graph`): the
+    query's mass starts on its ``k`` nearest candidates (`neighbour_affinities`) and moves along the graph's
+    edges, a share ``1 - alpha`` sent back to the start at every step (a personalised PageRank, as the
+    diffusion processes of the retrieval literature: Zhou et al. 2004, Donoser & Bischof 2013). A shape close
+    to the query's neighbours gathers mass though the query itself ranks it lower: the library's classes are
+    walked as clusters. The result, lower is nearer, is ``(1 - blend)`` times the rank by mass (ties, shapes
+    the walk never reached, by distance) plus ``blend`` times the rank by distance; ``exclude`` (the query's
+    source) and candidates without a finite distance keep theirs (+inf ranks after every other)."""
+    distances = np.asarray(distances, dtype=np.float64)
+    n = distances.shape[0]
+    usable = np.isfinite(distances)
+    if exclude is not None:
+        usable[exclude] = False
+    out = np.full(n, np.inf)
+    candidates = np.flatnonzero(usable)
+    if candidates.size == 0:
+        return out
+    start = neighbour_affinities(np.where(usable, distances, np.inf), k)
+    if not start.any():
+        return distances
+    start /= start.sum()
+    walk = graph * usable[:, None] * usable[None, :]
+    degree = walk.sum(axis=1, keepdims=True)
+    walk = np.divide(walk, degree, out=np.zeros_like(walk), where=degree > 0)
+    mass = start.copy()
+    for _ in range(steps):
+        mass = alpha * (mass @ walk) + (1 - alpha) * start
+    by_distance = np.argsort(distances[candidates], kind="stable")
+    distance_rank = np.empty(candidates.size)
+    distance_rank[by_distance] = np.arange(candidates.size)
+    mass_rank = np.empty(candidates.size)
+    mass_rank[np.lexsort((distance_rank, -mass[candidates]))] = np.arange(candidates.size)
+    out[candidates] = (1 - blend) * mass_rank + blend * distance_rank
+    if exclude is not None:
+        out[exclude] = distances[exclude]
+    return out
 
 # The ranking of each preset of `sparseshape.pipeline.PRESETS` (keyed by `Params.preset`). "robust" fuses complete
 # queries with the HKS bag-of-features, Shape-DNA (`sparseshape.bof`) and the covariance of the shape's own

@@ -55,7 +55,16 @@ from sparseshape.evaluation.tasks import (
 )
 from sparseshape.incomplete import DEFAULT_TARGETS, N_HOLES, PARTIAL_KINDS
 from sparseshape.pipeline import Params
-from sparseshape.ranking import Ranking, calibrate, calibration_stats, expanded, fuse, symmetrised
+from sparseshape.ranking import (
+    Ranking,
+    calibrate,
+    calibration_stats,
+    diffused,
+    expanded,
+    fuse,
+    library_graph,
+    symmetrised,
+)
 
 SWEEP_SPARSITIES = (1, 2, 3, 4, 6, 8)
 SWEEP_ATOMS = (12, 24, 48)
@@ -249,7 +258,9 @@ def run_evaluation(
         swept = _sweep_stacks(run, database, stack, sweep_plan, seed) if sweep else None
         scoring = _scoring(params, stack, swept, ranking.trim, *_partial_covariances(ranking, database, db_covariance))
         complete = library = None
-        if "complete" in plan.kinds or ranking.calibration != "none" or ranking.expansion > 0:
+        if "complete" in plan.kinds or ranking.calibration != "none" or ranking.expansion > 0 or (
+            ranking.diffusion and ranking.diffusion_partial
+        ):
             with run.timed("complete"):
                 complete = _score(run, stack, [r["descriptors"] for _, r in database], "complete shapes")
         calibrator = _calibrator(run, stack, complete, [s.sha256 for s, _ in database])
@@ -375,6 +386,7 @@ def _partial_queries(
         results = run.map(query_task, tasks, "partial queries")
     partial_d2 = _partial_distributions(run, database, db_d2, [task[0] for task in tasks])
     labels = np.array([s.label for s, _ in database])
+    graphs: dict[int, np.ndarray] = {}  # the library graph without each source, built once per source
     records = []
     for position, ((i, kind), levels) in enumerate(zip(jobs, results, strict=True)):
         shape = database[i][0]
@@ -402,6 +414,9 @@ def _partial_queries(
             if run.ranking.expansion > 0:
                 assert library is not None
                 ours = expanded(ours, library, run.ranking.expansion, run.ranking.expansion_weight, exclude=i)
+            if run.ranking.diffusion > 0 and run.ranking.diffusion_partial:
+                assert library is not None
+                ours = _diffused(run.ranking, ours, library, i, graphs)
             distances = {"ours": ours, "hks_bof": bof, "shape_dna": dna}
             records.append(_partial_record(shape, kind, level, plan, distances, labels, i))
             if swept is not None:
@@ -588,6 +603,8 @@ def _complete_queries(
     if run.ranking.expansion > 0:
         k, weight = run.ranking.expansion, run.ranking.expansion_weight
         ours = np.stack([expanded(row, library, k, weight, exclude=i) for i, row in enumerate(library)])
+    if run.ranking.diffusion > 0:
+        ours = np.stack([_diffused(run.ranking, row, library, i, {}) for i, row in enumerate(ours)])
     dna = baselines.shape_dna_distances(db_dna, db_dna)
     distances = {"ours": ours, "hks_bof": baselines.l1_distances(db_bof, db_bof), "shape_dna": dna}
     outcomes = {}
@@ -611,6 +628,17 @@ def _complete_queries(
         record["top5"] = [labels[j] for j in order[:5]]
         records.append(record)
     return records
+
+
+def _diffused(
+    ranking: Ranking, distances: np.ndarray, library: np.ndarray, source: int, graphs: dict[int, np.ndarray]
+) -> np.ndarray:
+    """``distances`` re-ranked by `diffused` over the library's graph without the query's ``source`` (kept in
+    ``graphs`` for the source's other queries): the source's own edges would lead the walk to its class."""
+    if source not in graphs:
+        graphs[source] = library_graph(library, ranking.diffusion, exclude=source)
+    return diffused(distances, graphs[source], ranking.diffusion, ranking.diffusion_alpha, ranking.diffusion_blend,
+                    exclude=source)
 
 
 # A query's distances (S,) and the database index of its source -> its calibrated distances

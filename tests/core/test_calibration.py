@@ -7,8 +7,11 @@ from sparseshape.ranking import (
     Ranking,
     calibrate,
     calibration_stats,
+    diffused,
     expanded,
     fuse,
+    library_graph,
+    neighbour_affinities,
     standardised,
     symmetrised,
     trimmed_mean,
@@ -160,3 +163,61 @@ def test_expansion_is_validated():
         Ranking(expansion=-1)
     with pytest.raises(ValueError, match="expansion_weight"):
         Ranking(expansion=3, expansion_weight=1.0)
+
+
+def _two_classes() -> np.ndarray:
+    """A library of two classes of four, 0-3 and 4-7: near each other within a class, far across."""
+    library = np.full((8, 8), 9.0)
+    for members in (range(4), range(4, 8)):
+        for a in members:
+            for b in members:
+                library[a, b] = 1.0 + 0.1 * abs(a - b)
+    np.fill_diagonal(library, 0.0)
+    return library
+
+
+def test_neighbour_affinities_are_the_k_nearest_and_blind_to_the_rows_scale():
+    row = np.array([3.0, 1.0, np.inf, 2.0, 5.0, 0.5])
+    a = neighbour_affinities(row, k=3)
+    assert np.flatnonzero(a).tolist() == [1, 3, 5]  # 1.0, 2.0, 0.5; the infinite one never
+    a = neighbour_affinities(row, k=3, exclude=np.array([False, False, False, False, False, True]))
+    assert np.flatnonzero(a).tolist() == [0, 1, 3]
+    assert a[1] == 1.0 and a[0] == pytest.approx(np.exp(-1.0))
+    np.testing.assert_allclose(neighbour_affinities(7 * row - 4, k=3), neighbour_affinities(row, k=3))
+
+
+def test_library_graph_is_symmetric_and_leaves_the_excluded_source_out():
+    graph = library_graph(_two_classes(), k=2, exclude=5)
+    np.testing.assert_allclose(graph, graph.T)
+    assert not graph[5].any() and not graph[:, 5].any()
+    assert (np.diag(graph)[np.arange(8) != 5] == 1.0).all()
+    assert not graph[:4, 4:].any()  # no edge across the classes
+
+
+def test_diffusion_lifts_the_class_of_the_querys_neighbours_above_a_look_alike():
+    library = _two_classes()
+    query = np.array([1.0, 1.1, 3.0, 3.1, 2.0, 8.0, 8.0, 8.0])  # two of class A, then B's look-alike 4
+    assert np.argsort(query)[:3].tolist() == [0, 1, 4]
+    ranked = diffused(query, library_graph(library, k=3), k=2, alpha=0.5, blend=0.0)
+    assert np.argsort(ranked)[:4].tolist() == [0, 1, 2, 3]  # A's other two walked to through 0 and 1
+    # blend 1: the query's own ranking, as ranks
+    np.testing.assert_array_equal(np.argsort(diffused(query, library_graph(library, 3), 2, blend=1.0)),
+                                  np.argsort(query))
+
+
+def test_diffusion_keeps_the_source_and_unscored_candidates_out():
+    library = _two_classes()
+    query = np.array([0.1, 1.0, 1.1, 3.0, np.inf, 2.0, 8.0, 8.0])
+    ranked = diffused(query, library_graph(library, 3, exclude=0), k=2, exclude=0)
+    assert ranked[0] == query[0] and np.isinf(ranked[4])
+    rest = np.delete(ranked, [0, 4])
+    assert ((rest >= 0) & (rest <= 5)).all()  # blended ranks among the six scored candidates
+
+
+def test_diffusion_is_validated():
+    with pytest.raises(ValueError, match="diffusion must"):
+        Ranking(diffusion=-1)
+    with pytest.raises(ValueError, match="diffusion_alpha"):
+        Ranking(diffusion=5, diffusion_alpha=1.0)
+    with pytest.raises(ValueError, match="diffusion_blend"):
+        Ranking(diffusion=5, diffusion_blend=1.5)
