@@ -33,6 +33,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
+from scipy import sparse
 
 CALIBRATIONS = ("none", "znorm", "csls")
 SCOPES = ("complete", "all")
@@ -350,38 +351,52 @@ def neighbour_affinities(distances: np.ndarray, k: int, exclude: np.ndarray | No
     return affinities
 
 
-def library_graph(library: np.ndarray, k: int, exclude: int | None = None) -> np.ndarray:
-    """The library's symmetric neighbour graph: row t holds `neighbour_affinities` of ``library[t]`` (t itself
-    and ``exclude`` never among them), averaged with its transpose, each shape linked to itself with weight 1;
-    ``exclude``'s row and column are zero (a query's source is not in its library)."""
+def neighbour_links(library: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each library shape's ``k`` nearest others and their `neighbour_affinities`: what a service would store per
+    shape (row t of ``library``, t as a complete query, itself never a neighbour). Returns ``(neighbours,
+    affinities)``, both ``(n, k)``; ``-1`` and ``0`` where a row has fewer than ``k`` finite candidates."""
     n = len(library)
-    never = np.zeros(n, dtype=bool)
-    if exclude is not None:
-        never[exclude] = True
-    graph = np.zeros((n, n))
+    neighbours = np.full((n, k), -1, dtype=np.int64)
+    affinities = np.zeros((n, k), dtype=np.float64)
+    itself = np.zeros(n, dtype=bool)
     for t in range(n):
-        if t == exclude:
-            continue
-        never[t] = True
-        graph[t] = neighbour_affinities(np.asarray(library[t], dtype=np.float64), k, never)
-        never[t] = t == exclude
-    graph = (graph + graph.T) / 2
-    graph[np.arange(n), np.arange(n)] = 1.0
-    if exclude is not None:
-        graph[exclude, exclude] = 0.0
-    return graph
+        itself[t] = True
+        row = neighbour_affinities(np.asarray(library[t], dtype=np.float64), k, itself)
+        itself[t] = False
+        linked = np.flatnonzero(row)
+        linked = linked[np.argsort(-row[linked], kind="stable")]
+        neighbours[t, : linked.size] = linked
+        affinities[t, : linked.size] = row[linked]
+    return neighbours, affinities
+
+
+def links_graph(neighbours: np.ndarray, affinities: np.ndarray) -> sparse.csr_matrix:
+    """The symmetric neighbour graph of `neighbour_links`' lists: each link averaged with its reverse (0 where
+    there is none), each shape linked to itself with weight 1. Sparse: ``n * (2k + 1)`` entries at most."""
+    n = len(neighbours)
+    rows = np.repeat(np.arange(n), neighbours.shape[1])
+    cols = neighbours.ravel()
+    keep = cols >= 0
+    links = sparse.csr_matrix((affinities.ravel()[keep], (rows[keep], cols[keep])), shape=(n, n))
+    return ((links + links.T) / 2 + sparse.identity(n, format="csr")).tocsr()
+
+
+def library_graph(library: np.ndarray, k: int) -> sparse.csr_matrix:
+    """`links_graph` of the library's own `neighbour_links`."""
+    return links_graph(*neighbour_links(library, k))
 
 
 def diffused(
     distances: np.ndarray,
-    graph: np.ndarray,
+    graph: np.ndarray | sparse.spmatrix,
     k: int,
     alpha: float = 0.5,
     blend: float = 0.5,
     exclude: int | None = None,
     steps: int = 30,
 ) -> np.ndarray:
-    """A query's ranking re-ranked by diffusion over the library's neighbour graph (`library_graph`): the
+    """A query's ranking re-ranked by diffusion over the library's neighbour graph (`library_graph`, dense or
+    sparse; ``exclude`` and the candidates without a finite distance are taken out of it): the
     query's mass starts on its ``k`` nearest candidates (`neighbour_affinities`) and moves along the graph's
     edges, a share ``1 - alpha`` sent back to the start at every step (a personalised PageRank, as the
     diffusion processes of the retrieval literature: Zhou et al. 2004, Donoser & Bischof 2013). A shape close
@@ -402,12 +417,14 @@ def diffused(
     if not start.any():
         return distances
     start /= start.sum()
-    walk = graph * usable[:, None] * usable[None, :]
-    degree = walk.sum(axis=1, keepdims=True)
-    walk = np.divide(walk, degree, out=np.zeros_like(walk), where=degree > 0)
+    keep = sparse.diags(usable.astype(np.float64))
+    walk = keep @ sparse.csr_matrix(graph) @ keep  # the source and unscored candidates are not in the walk
+    degree = np.asarray(walk.sum(axis=1)).ravel()
+    inverse = np.divide(1.0, degree, out=np.zeros_like(degree), where=degree > 0)
+    walk_t = (sparse.diags(inverse) @ walk).T.tocsr()  # row-stochastic, transposed: mass moves along rows
     mass = start.copy()
     for _ in range(steps):
-        mass = alpha * (mass @ walk) + (1 - alpha) * start
+        mass = alpha * (walk_t @ mass) + (1 - alpha) * start
     by_distance = np.argsort(distances[candidates], kind="stable")
     distance_rank = np.empty(candidates.size)
     distance_rank[by_distance] = np.arange(candidates.size)

@@ -35,6 +35,7 @@ from typing import Any
 
 import numba
 import numpy as np
+from scipy import sparse
 from threadpoolctl import threadpool_limits
 
 from sparseshape import bof, calibration
@@ -386,7 +387,7 @@ def _partial_queries(
         results = run.map(query_task, tasks, "partial queries")
     partial_d2 = _partial_distributions(run, database, db_d2, [task[0] for task in tasks])
     labels = np.array([s.label for s, _ in database])
-    graphs: dict[int, np.ndarray] = {}  # the library graph without each source, built once per source
+    graphs: dict[int, sparse.csr_matrix] = {}  # the library's graph, built once
     records = []
     for position, ((i, kind), levels) in enumerate(zip(jobs, results, strict=True)):
         shape = database[i][0]
@@ -604,7 +605,8 @@ def _complete_queries(
         k, weight = run.ranking.expansion, run.ranking.expansion_weight
         ours = np.stack([expanded(row, library, k, weight, exclude=i) for i, row in enumerate(library)])
     if run.ranking.diffusion > 0:
-        ours = np.stack([_diffused(run.ranking, row, library, i, {}) for i, row in enumerate(ours)])
+        graphs: dict[int, sparse.csr_matrix] = {}
+        ours = np.stack([_diffused(run.ranking, row, library, i, graphs) for i, row in enumerate(ours)])
     dna = baselines.shape_dna_distances(db_dna, db_dna)
     distances = {"ours": ours, "hks_bof": baselines.l1_distances(db_bof, db_bof), "shape_dna": dna}
     outcomes = {}
@@ -631,13 +633,15 @@ def _complete_queries(
 
 
 def _diffused(
-    ranking: Ranking, distances: np.ndarray, library: np.ndarray, source: int, graphs: dict[int, np.ndarray]
+    ranking: Ranking, distances: np.ndarray, library: np.ndarray, source: int, graphs: dict[int, sparse.csr_matrix]
 ) -> np.ndarray:
-    """``distances`` re-ranked by `diffused` over the library's graph without the query's ``source`` (kept in
-    ``graphs`` for the source's other queries): the source's own edges would lead the walk to its class."""
-    if source not in graphs:
-        graphs[source] = library_graph(library, ranking.diffusion, exclude=source)
-    return diffused(distances, graphs[source], ranking.diffusion, ranking.diffusion_alpha, ranking.diffusion_blend,
+    """``distances`` re-ranked by `diffused` over the library's graph (built once, kept in ``graphs``), the
+    query's ``source`` masked out of the walk: the graph a service holds, whose stored shapes' links were chosen
+    with the source among them (as the fused rows are scaled with it, `bench.service_parity`)."""
+    if ranking.diffusion not in graphs:
+        graphs[ranking.diffusion] = library_graph(library, ranking.diffusion)
+    graph = graphs[ranking.diffusion]
+    return diffused(distances, graph, ranking.diffusion, ranking.diffusion_alpha, ranking.diffusion_blend,
                     exclude=source)
 
 

@@ -11,7 +11,9 @@ from sparseshape.ranking import (
     expanded,
     fuse,
     library_graph,
+    links_graph,
     neighbour_affinities,
+    neighbour_links,
     standardised,
     symmetrised,
     trimmed_mean,
@@ -186,12 +188,19 @@ def test_neighbour_affinities_are_the_k_nearest_and_blind_to_the_rows_scale():
     np.testing.assert_allclose(neighbour_affinities(7 * row - 4, k=3), neighbour_affinities(row, k=3))
 
 
-def test_library_graph_is_symmetric_and_leaves_the_excluded_source_out():
-    graph = library_graph(_two_classes(), k=2, exclude=5)
-    np.testing.assert_allclose(graph, graph.T)
-    assert not graph[5].any() and not graph[:, 5].any()
-    assert (np.diag(graph)[np.arange(8) != 5] == 1.0).all()
-    assert not graph[:4, 4:].any()  # no edge across the classes
+def test_neighbour_links_are_what_the_library_graph_is_built_from():
+    library = _two_classes()
+    library[7, :] = np.inf  # a shape that scored nothing links to nothing
+    neighbours, affinities = neighbour_links(library, k=2)
+    assert neighbours.shape == affinities.shape == (8, 2)
+    assert neighbours[0].tolist() == [1, 2] and affinities[0, 0] == 1.0  # nearest first, itself never
+    assert neighbours[7].tolist() == [-1, -1] and not affinities[7].any()
+    graph = library_graph(library, k=2)
+    np.testing.assert_allclose(graph.toarray(), links_graph(neighbours, affinities).toarray())
+    np.testing.assert_allclose(graph.toarray(), graph.toarray().T)
+    assert (graph.diagonal() == 1.0).all()
+    assert not graph.toarray()[:4, 4:].any()  # no edge across the classes
+    assert graph[0, 1] == pytest.approx((1.0 + 1.0) / 2) and graph[0, 2] == pytest.approx(np.exp(-1.0) / 2)
 
 
 def test_diffusion_lifts_the_class_of_the_querys_neighbours_above_a_look_alike():
@@ -200,6 +209,7 @@ def test_diffusion_lifts_the_class_of_the_querys_neighbours_above_a_look_alike()
     assert np.argsort(query)[:3].tolist() == [0, 1, 4]
     ranked = diffused(query, library_graph(library, k=3), k=2, alpha=0.5, blend=0.0)
     assert np.argsort(ranked)[:4].tolist() == [0, 1, 2, 3]  # A's other two walked to through 0 and 1
+    np.testing.assert_array_equal(diffused(query, library_graph(library, k=3).toarray(), k=2, blend=0.0), ranked)
     # blend 1: the query's own ranking, as ranks
     np.testing.assert_array_equal(np.argsort(diffused(query, library_graph(library, 3), 2, blend=1.0)),
                                   np.argsort(query))
@@ -208,8 +218,12 @@ def test_diffusion_lifts_the_class_of_the_querys_neighbours_above_a_look_alike()
 def test_diffusion_keeps_the_source_and_unscored_candidates_out():
     library = _two_classes()
     query = np.array([0.1, 1.0, 1.1, 3.0, np.inf, 2.0, 8.0, 8.0])
-    ranked = diffused(query, library_graph(library, 3, exclude=0), k=2, exclude=0)
+    graph = library_graph(library, 3)
+    ranked = diffused(query, graph, k=2, exclude=0)
     assert ranked[0] == query[0] and np.isinf(ranked[4])
+    rewired = graph.toarray()
+    rewired[0, :] = rewired[:, 0] = 1.0  # the source's edges are not walked, whatever they are
+    np.testing.assert_array_equal(diffused(query, rewired, k=2, exclude=0), ranked)
     rest = np.delete(ranked, [0, 4])
     assert ((rest >= 0) & (rest <= 5)).all()  # blended ranks among the six scored candidates
 

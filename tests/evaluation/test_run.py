@@ -391,30 +391,32 @@ def test_balls_are_a_kind_made_only_when_named(dataset, cache, report):
     assert "# Balls: pieces per query" in engine.render_markdown(balls)
 
 
-def test_diffusion_re_ranks_over_a_library_graph_without_each_querys_source(report, dataset, cache, monkeypatch):
-    """Blend 1 keeps each query's own ranking, so ours ranks as without diffusion; every query, partial or
-    complete, walks a graph its own source is not in."""
+def test_diffusion_re_ranks_over_one_library_graph(report, dataset, cache, monkeypatch):
+    """Blend 1 keeps each query's own ranking, so ours ranks as without diffusion; the graph is built once a
+    kind of query, from the complete shapes' ranking, and by default only complete queries walk it."""
     run = dict(kinds=("holes", "complete"), strengths=(1,), cache_dir=cache, resamples=100)
     kept = engine.run_evaluation(
         dataset, FAST, **run, ranking=Ranking(diffusion=2, diffusion_partial=True, diffusion_blend=1.0)
     )
     ranks = {q["id"]: q["rank"]["ours"] for q in report.queries}
     assert [q["rank"]["ours"] for q in kept.queries] == [ranks[q["id"]] for q in kept.queries]
-    excluded: list[int | None] = []
+    built: list[int] = []
 
-    def recorded(library, k, exclude=None):
-        excluded.append(exclude)
-        return library_graph(library, k, exclude)
+    def recorded(library, k):
+        built.append(len(library))
+        return library_graph(library, k)
 
     monkeypatch.setattr(run_module, "library_graph", recorded)
     walked = engine.run_evaluation(
         dataset, FAST, **run, ranking=Ranking(diffusion=2, diffusion_partial=True, diffusion_blend=0.0)
     )
     assert walked.settings["ranking"]["diffusion"] == 2
-    assert sorted(excluded, key=str) == sorted([*range(9), *range(9)], key=str)  # once per source and kind
+    assert built == [9, 9]  # partial queries, then complete ones
     assert all(1 <= q["rank"]["ours"] <= 8 for q in walked.queries)
-    excluded.clear()  # by default complete queries only: partial ones rank as without diffusion
+    built.clear()
     complete_only = engine.run_evaluation(dataset, FAST, **run, ranking=Ranking(diffusion=2, diffusion_blend=0.0))
-    assert sorted(excluded) == list(range(9))
+    assert built == [9]
     holes = [q for q in complete_only.queries if q["kind"] == "holes"]
     assert [q["rank"]["ours"] for q in holes] == [ranks[q["id"]] for q in holes]
+    walked_complete = [q["rank"]["ours"] for q in walked.queries if q["kind"] == "complete"]
+    assert [q["rank"]["ours"] for q in complete_only.queries if q["kind"] == "complete"] == walked_complete
