@@ -90,6 +90,9 @@ class Ranking:
         from its ``expansion`` nearest candidates; 0: off.
     expansion_weight : float in [0, 1)
         The library rankings' share of the blend.
+    mutual_proximity : bool
+        Rank a complete query by the empirical mutual proximity of its fused distances (`mutual_proximity`):
+        against the query's own distances and each candidate's as the library's complete queries see it.
     diffusion : int
         Diffusion over the library's neighbour graph (`diffused`) for queries without a boundary: each library
         shape linked to its ``diffusion`` nearest, the query's mass spread from its ``diffusion`` nearest; 0: off.
@@ -122,6 +125,7 @@ class Ranking:
     partial_covariance_fusion: float = 0.0
     partial_d2_fusion: float = 0.0
     d2_fusion: float = 0.0
+    mutual_proximity: bool = False
     diffusion: int = 0
     diffusion_partial: bool = False
     diffusion_alpha: float = 0.5
@@ -332,6 +336,37 @@ def expanded(
     return blended
 
 
+
+def mutual_proximity(distances: np.ndarray, library: np.ndarray, exclude: int | None = None) -> np.ndarray:
+    """Empirical mutual proximity (Schnitzer et al. 2012; Feldbauer & Flexer 2019), lower is nearer: ``1 -
+    P(the query's other candidates are farther than d_j) * P(the library's shapes are farther from j than
+    d_j)``, the second share over column j of ``library`` (``library[t, j]``: shape t's distance to j as a
+    complete query), its diagonal, non-finite entries and the ``exclude`` row (the query's source) left out. A
+    hub, near to everything, is near to the query by its column's standards only when it is very near: the
+    hub's advantage goes. ``exclude`` and candidates without a finite distance keep theirs."""
+    distances = np.asarray(distances, dtype=np.float64)
+    library = np.asarray(library, dtype=np.float64)
+    n = distances.shape[0]
+    usable = np.isfinite(distances)
+    if exclude is not None:
+        usable[exclude] = False
+    out = distances.copy()
+    values = np.sort(distances[usable])
+    if values.size < 2:
+        return out
+    farther = values.size - np.searchsorted(values, distances[usable], side="right")
+    own = farther / (values.size - 1)
+    seen = np.isfinite(library)
+    seen[np.arange(n), np.arange(n)] = False
+    if exclude is not None:
+        seen[exclude] = False
+    columns = library[:, usable]
+    counted = seen[:, usable]
+    beyond = ((columns > distances[usable][None, :]) & counted).sum(axis=0)
+    total = counted.sum(axis=0)
+    theirs = np.divide(beyond, total, out=np.zeros(beyond.shape), where=total > 0)
+    out[usable] = 1.0 - own * theirs
+    return out
 
 def neighbour_affinities(distances: np.ndarray, k: int, exclude: np.ndarray | None = None) -> np.ndarray:
     """Gaussian affinities of a row's ``k`` nearest candidates, zero elsewhere: ``exp(-((d - d_1) / (d_k -

@@ -64,6 +64,7 @@ from sparseshape.ranking import (
     expanded,
     fuse,
     library_graph,
+    mutual_proximity,
     symmetrised,
 )
 
@@ -271,6 +272,8 @@ def run_evaluation(
                 run, complete, db_dna, _shipped_bof(database, ranking), calibrator, db_covariance,
                 db_d2 if ranking.d2_fusion > 0 else None,
             )
+            if ranking.mutual_proximity:  # each row against the others, its own source left out of them
+                library = np.stack([mutual_proximity(row, library, exclude=i) for i, row in enumerate(library)])
         records = _partial_queries(
             run, database, plan, scoring, vocabulary, (db_bof, db_dna), swept, calibrator, library, db_d2
         )

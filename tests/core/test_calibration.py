@@ -12,6 +12,7 @@ from sparseshape.ranking import (
     fuse,
     library_graph,
     links_graph,
+    mutual_proximity,
     neighbour_affinities,
     neighbour_links,
     standardised,
@@ -235,3 +236,30 @@ def test_diffusion_is_validated():
         Ranking(diffusion=5, diffusion_alpha=1.0)
     with pytest.raises(ValueError, match="diffusion_blend"):
         Ranking(diffusion=5, diffusion_blend=1.5)
+
+
+def test_mutual_proximity_takes_a_hubs_advantage_away():
+    # shape 3 is a hub: near every shape (its column is small); shape 1 is near the query alone
+    library = np.array([
+        [0.0, 5.0, 5.0, 1.0],
+        [5.0, 0.0, 5.0, 1.0],
+        [5.0, 5.0, 0.0, 1.0],
+        [5.0, 5.0, 5.0, 0.0],
+    ])
+    query = np.array([np.inf, 1.2, 4.0, 1.0])  # the hub is nearest by a little
+    assert np.nanargmin(query) == 3
+    mp = mutual_proximity(query, library)
+    assert np.argmin(mp) == 1  # by the hub's column, 1.0 is not near at all
+    assert np.isinf(mp[0])  # an unscored candidate keeps its distance
+
+
+def test_mutual_proximity_leaves_the_source_out_of_every_column():
+    rng = np.random.default_rng(1)
+    library = rng.random((6, 6))
+    query = rng.random(6)
+    moved = library.copy()
+    moved[2] = rng.random(6)  # the source's own row is in no column's share
+    a = mutual_proximity(query, library, exclude=2)
+    np.testing.assert_array_equal(a, mutual_proximity(query, moved, exclude=2))
+    assert a[2] == query[2]
+    assert ((np.delete(a, 2) >= 0) & (np.delete(a, 2) <= 1)).all()

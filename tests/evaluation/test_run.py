@@ -20,7 +20,7 @@ from sparseshape.evaluation.report import FORMAT
 from sparseshape.evaluation.scoring import Scoring
 from sparseshape.incomplete import make_incomplete
 from sparseshape.mesh import vertex_components
-from sparseshape.ranking import Ranking, library_graph
+from sparseshape.ranking import Ranking, library_graph, mutual_proximity
 from tests.core.shapes import make_creature_dataset
 from tests.core.test_incomplete import thin_tube
 
@@ -420,3 +420,18 @@ def test_diffusion_re_ranks_over_one_library_graph(report, dataset, cache, monke
     assert [q["rank"]["ours"] for q in holes] == [ranks[q["id"]] for q in holes]
     walked_complete = [q["rank"]["ours"] for q in walked.queries if q["kind"] == "complete"]
     assert [q["rank"]["ours"] for q in complete_only.queries if q["kind"] == "complete"] == walked_complete
+
+
+def test_mutual_proximity_transforms_every_row_of_the_librarys_ranking(dataset, cache, monkeypatch):
+    calls: list[int | None] = []
+
+    def recorded(distances, library, exclude=None):
+        calls.append(exclude)
+        return mutual_proximity(distances, library, exclude)
+
+    monkeypatch.setattr(run_module, "mutual_proximity", recorded)
+    run = dict(kinds=("complete",), cache_dir=cache, resamples=100)
+    report = engine.run_evaluation(dataset, FAST, **run, ranking=Ranking(mutual_proximity=True))
+    assert sorted(calls) == list(range(9))  # each library shape's row, its own source left out of the columns
+    assert report.settings["ranking"]["mutual_proximity"] is True
+    assert all(1 <= q["rank"]["ours"] <= 8 for q in report.queries)
