@@ -20,7 +20,9 @@ the candidate's dictionary reconstructs best: a partial match, "the query is a p
 Diffusion. A library whose classes are clusters lets a query reach the shapes near its nearest ones: its
 ranking re-ranked by a walk over the library's neighbour graph (`diffused`, `library_graph`), a transductive
 lever of the retrieval literature. It needs each library shape's neighbours, which the service does not store, so
-it is an evaluation option only (docs/evaluation.md, "Diffusion over the library's neighbour graph").
+it is an evaluation option only (docs/evaluation.md, "Diffusion over the library's neighbour graph"). So is the
+mutual proximity of a complete query's distances (`mutual_proximity`), which needs each candidate's column of the
+library's own ranking.
 
 Each applies to queries with a boundary (partial) or without (complete) as `Ranking.scope` / by definition says;
 which descriptors or distances a caller passes decides nothing else.
@@ -336,7 +338,6 @@ def expanded(
     return blended
 
 
-
 def mutual_proximity(distances: np.ndarray, library: np.ndarray, exclude: int | None = None) -> np.ndarray:
     """Empirical mutual proximity (Schnitzer et al. 2012; Feldbauer & Flexer 2019), lower is nearer: ``1 -
     P(the query's other candidates are farther than d_j) * P(the library's shapes are farther from j than
@@ -367,6 +368,7 @@ def mutual_proximity(distances: np.ndarray, library: np.ndarray, exclude: int | 
     theirs = np.divide(beyond, total, out=np.zeros(beyond.shape), where=total > 0)
     out[usable] = 1.0 - own * theirs
     return out
+
 
 def neighbour_affinities(distances: np.ndarray, k: int, exclude: np.ndarray | None = None) -> np.ndarray:
     """Gaussian affinities of a row's ``k`` nearest candidates, zero elsewhere: ``exp(-((d - d_1) / (d_k -
@@ -469,6 +471,7 @@ def diffused(
     if exclude is not None:
         out[exclude] = distances[exclude]
     return out
+
 
 # The ranking of each preset of `sparseshape.pipeline.PRESETS` (keyed by `Params.preset`). "robust" fuses complete
 # queries with the HKS bag-of-features, Shape-DNA (`sparseshape.bof`) and the covariance of the shape's own

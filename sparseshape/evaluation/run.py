@@ -390,7 +390,8 @@ def _partial_queries(
         results = run.map(query_task, tasks, "partial queries")
     partial_d2 = _partial_distributions(run, database, db_d2, [task[0] for task in tasks])
     labels = np.array([s.label for s, _ in database])
-    graphs: dict[int, sparse.csr_matrix] = {}  # the library's graph, built once
+    walks = run.ranking.diffusion > 0 and run.ranking.diffusion_partial
+    graph = library_graph(library, run.ranking.diffusion) if walks and library is not None else None
     records = []
     for position, ((i, kind), levels) in enumerate(zip(jobs, results, strict=True)):
         shape = database[i][0]
@@ -418,9 +419,8 @@ def _partial_queries(
             if run.ranking.expansion > 0:
                 assert library is not None
                 ours = expanded(ours, library, run.ranking.expansion, run.ranking.expansion_weight, exclude=i)
-            if run.ranking.diffusion > 0 and run.ranking.diffusion_partial:
-                assert library is not None
-                ours = _diffused(run.ranking, ours, library, i, graphs)
+            if graph is not None:
+                ours = _diffused(run.ranking, ours, graph, i)
             distances = {"ours": ours, "hks_bof": bof, "shape_dna": dna}
             records.append(_partial_record(shape, kind, level, plan, distances, labels, i))
             if swept is not None:
@@ -608,8 +608,8 @@ def _complete_queries(
         k, weight = run.ranking.expansion, run.ranking.expansion_weight
         ours = np.stack([expanded(row, library, k, weight, exclude=i) for i, row in enumerate(library)])
     if run.ranking.diffusion > 0:
-        graphs: dict[int, sparse.csr_matrix] = {}
-        ours = np.stack([_diffused(run.ranking, row, library, i, graphs) for i, row in enumerate(ours)])
+        graph = library_graph(library, run.ranking.diffusion)
+        ours = np.stack([_diffused(run.ranking, row, graph, i) for i, row in enumerate(ours)])
     dna = baselines.shape_dna_distances(db_dna, db_dna)
     distances = {"ours": ours, "hks_bof": baselines.l1_distances(db_bof, db_bof), "shape_dna": dna}
     outcomes = {}
@@ -635,15 +635,10 @@ def _complete_queries(
     return records
 
 
-def _diffused(
-    ranking: Ranking, distances: np.ndarray, library: np.ndarray, source: int, graphs: dict[int, sparse.csr_matrix]
-) -> np.ndarray:
-    """``distances`` re-ranked by `diffused` over the library's graph (built once, kept in ``graphs``), the
-    query's ``source`` masked out of the walk: the graph a service holds, whose stored shapes' links were chosen
-    with the source among them (as the fused rows are scaled with it, `bench.service_parity`)."""
-    if ranking.diffusion not in graphs:
-        graphs[ranking.diffusion] = library_graph(library, ranking.diffusion)
-    graph = graphs[ranking.diffusion]
+def _diffused(ranking: Ranking, distances: np.ndarray, graph: sparse.csr_matrix, source: int) -> np.ndarray:
+    """``distances`` re-ranked by `diffused` over the library's ``graph`` (`library_graph`), the query's
+    ``source`` masked out of the walk: the graph a service holds, whose stored shapes' links were chosen with the
+    source among them (as the fused rows are scaled with it, `bench.service_parity`)."""
     return diffused(distances, graph, ranking.diffusion, ranking.diffusion_alpha, ranking.diffusion_blend,
                     exclude=source)
 
