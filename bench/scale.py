@@ -104,7 +104,7 @@ def index_bytes(dictionaries: np.ndarray, row_labels: list[str]) -> dict:
     """Bytes of the `IndexSnapshot` the API would hold for this library, by column: the arrays' buffers plus,
     for the object column, each distinct str once (the labels shared, as `ShapeIndex` keeps them; the index
     holds no names), counted by ``sys.getsizeof`` rounded up to pymalloc's 8-byte blocks."""
-    from app.store.index import IndexSnapshot, _objects, _shared
+    from app.store.index import N_LINKS, IndexSnapshot, _objects, _shared
     from sparseshape.bof import N_SHAPE_DNA, N_WORDS
     from sparseshape.covariance import covariance_length
     from sparseshape.distribution import N_BINS
@@ -116,8 +116,10 @@ def index_bytes(dictionaries: np.ndarray, row_labels: list[str]) -> dict:
     dna = np.full((S, N_SHAPE_DNA), np.nan, dtype=np.float16)
     covariance = np.full((S, covariance_length(dictionaries.shape[1])), np.nan, dtype=np.float16)
     d2 = np.zeros((S, N_BINS), dtype=np.uint8)
+    link_ids = np.zeros((S, N_LINKS), dtype=np.int32)  # every shape linked: the walk's columns at their size
+    link_affinities = np.zeros((S, N_LINKS), dtype=np.float16)
     snapshot = IndexSnapshot(ids, dictionaries, labels, np.zeros(S, dtype=bool), bof, dna, covariance, covariance, d2,
-                             d2)
+                             d2, link_ids, link_affinities, np.ones(S, dtype=bool))
 
     def strings(column: np.ndarray) -> int:
         distinct = {id(v): v for v in column.tolist() if v is not None}
@@ -125,7 +127,7 @@ def index_bytes(dictionaries: np.ndarray, row_labels: list[str]) -> dict:
 
     parts = {name: int(getattr(snapshot, name).nbytes)
              for name in ("ids", "dictionaries", "thumbnails", "bof", "shape_dna", "covariance", "version_covariance",
-                          "d2", "version_d2")}
+                          "d2", "version_d2", "link_ids", "link_affinities", "linked")}
     parts["labels"] = strings(snapshot.labels)
     return {"index_bytes": sum(parts.values()), "index_bytes_by_column": parts}
 

@@ -419,8 +419,10 @@ def links_graph(neighbours: np.ndarray, affinities: np.ndarray) -> sparse.csr_ma
 
 
 def library_graph(library: np.ndarray, k: int) -> sparse.csr_matrix:
-    """`links_graph` of the library's own `neighbour_links`."""
-    return links_graph(*neighbour_links(library, k))
+    """`links_graph` of the library's own `neighbour_links`, the affinities rounded to float16 as the service's
+    index holds them (`app.store.index`)."""
+    neighbours, affinities = neighbour_links(library, k)
+    return links_graph(neighbours, affinities.astype(np.float32).astype(np.float16).astype(np.float64))
 
 
 def diffused(
@@ -431,6 +433,7 @@ def diffused(
     blend: float = 0.5,
     exclude: int | None = None,
     steps: int = 30,
+    unlinked: np.ndarray | None = None,
 ) -> np.ndarray:
     """A query's ranking re-ranked by diffusion over the library's neighbour graph (`library_graph`, dense or
     sparse; ``exclude`` and the candidates without a finite distance are taken out of it): the
@@ -440,7 +443,9 @@ def diffused(
     to the query's neighbours gathers mass though the query itself ranks it lower: the library's classes are
     walked as clusters. The result, lower is nearer, is ``(1 - blend)`` times the rank by mass (ties, shapes
     the walk never reached, by distance) plus ``blend`` times the rank by distance; ``exclude`` (the query's
-    source) and candidates without a finite distance keep theirs (+inf ranks after every other)."""
+    source) and candidates without a finite distance keep theirs (+inf ranks after every other). ``unlinked``: a
+    boolean mask of candidates whose own links are not known yet (a service's shape stored since its last
+    relink): the walk cannot rank them fairly, so each is ranked by its rank by distance alone."""
     distances = np.asarray(distances, dtype=np.float64)
     n = distances.shape[0]
     usable = np.isfinite(distances)
@@ -468,6 +473,9 @@ def diffused(
     mass_rank = np.empty(candidates.size)
     mass_rank[np.lexsort((distance_rank, -mass[candidates]))] = np.arange(candidates.size)
     out[candidates] = (1 - blend) * mass_rank + blend * distance_rank
+    if unlinked is not None:
+        alone = unlinked[candidates]
+        out[candidates[alone]] = distance_rank[alone]
     if exclude is not None:
         out[exclude] = distances[exclude]
     return out
@@ -484,7 +492,8 @@ def diffused(
 PRESET_RANKINGS: dict[str, Ranking] = {
     "paper": Ranking(),
     "robust": Ranking(fusion=1 / 5, dna_fusion=1 / 5, covariance_fusion=1 / 5, d2_fusion=1 / 5,
-                      partial_covariance_fusion=1 / 4, partial_d2_fusion=1 / 4, fusion_scale="robust"),
+                      partial_covariance_fusion=1 / 4, partial_d2_fusion=1 / 4, fusion_scale="robust",
+                      diffusion=5),
 }
 
 

@@ -205,11 +205,12 @@ class SearchResponse(BaseModel):
         "GET /v1/search/{query_handle}/explain/{shape_id} (short-lived, this API process only; "
         "none for /similar or a query too large to keep)",
     )
-    ranking: Literal["fused", "raw"] = Field(
+    ranking: Literal["diffused", "fused", "raw"] = Field(
         default="raw",
-        description="what the matches are ordered by: 'fused', for a query without boundary under a preset that "
-        "fuses (robust), a late fusion of eq. 9 with an HKS bag-of-features distance, each standardised over the "
-        "candidates; 'raw', eq. 9 alone. A match's distance is eq. 9 either way",
+        description="what the matches are ordered by: 'fused', for a query under a preset that fuses (robust), a "
+        "late fusion of eq. 9 with global descriptor distances, each scaled over the candidates; 'diffused', for a "
+        "query without boundary, that fused ranking re-ranked by a walk over the library's neighbour links "
+        "(`sparseshape relink` stores them); 'raw', eq. 9 alone. A match's distance is eq. 9 in every case",
     )
     ranking_reason: str | None = Field(
         default=None, description="why a query the preset would fuse was ranked raw (absent otherwise)"
@@ -225,7 +226,7 @@ class SearchResponse(BaseModel):
             timing_ms=result.timing_ms,
             explain=Explain.of(result.explain) if result.explain is not None else None,
             query_handle=result.query_handle,
-            ranking="fused" if result.ranking == "fused" else "raw",
+            ranking="diffused" if result.ranking == "diffused" else "fused" if result.ranking == "fused" else "raw",
             ranking_reason=result.ranking_reason,
         )
 

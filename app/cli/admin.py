@@ -1,4 +1,5 @@
-"""``sparseshape keys | requeue | doctor | reindex``: operator commands that work on the database directly."""
+"""``sparseshape keys | requeue | doctor | reindex | relink``: operator commands that work on the database
+directly."""
 
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ def register(app: typer.Typer) -> None:
     app.command("requeue")(requeue)
     app.command("doctor")(doctor)
     app.command("reindex")(reindex)
+    app.command("relink")(relink)
 
 
 def _services():  # type: ignore[no-untyped-def]
@@ -151,6 +153,42 @@ def doctor(
         console.print("run [bold]sparseshape doctor --repair[/] to fix them")
         raise typer.Exit(1)
     console.print("[green]consistent[/]" if not report.problems else "[green]repaired[/]")
+
+
+# ---- relink ----------------------------------------------------------------------------------------------
+
+
+def relink(
+    everything: Annotated[
+        bool, typer.Option("--all", help="link every ready shape again (after the library grew), not only new ones")
+    ] = False,
+) -> None:
+    """Store each ready shape's neighbour links (its nearest others under the complete ranking), which the robust
+    preset's ranking of complete queries walks; one /similar search a shape. Until a shape is linked a search
+    ranks it by its fused rank alone and says so in ``ranking_reason``. Run it after a batch of uploads (or
+    `reindex`); ``--all`` now and then as the library grows. Resumable: a rerun links what is left."""
+    from app.cli.server import settings_or_exit
+    from app.services.container import build_services
+    from app.services.links import relink as relink_shapes
+    from sparseshape.ranking import PRESET_RANKINGS
+
+    settings = settings_or_exit()
+    if PRESET_RANKINGS[settings.preset].diffusion == 0:
+        console.print(f"the {settings.preset} preset does not walk neighbour links: nothing to do")
+        return
+    # one query child (no upload is described here), scored in this process whatever SPARSESHAPE_SCORING says
+    services = build_services(settings.model_copy(update={"query_pool_size": 1, "scoring": "local"}))
+    columns = [TextColumn("linking"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn()]
+    try:
+        with Progress(*columns, console=console) as bar:
+            task = bar.add_task("relink", total=None)
+            report = relink_shapes(services, everything=everything,
+                                   progress=lambda done, total: bar.update(task, completed=done, total=total))
+    finally:
+        services.pool.shutdown()
+        services.engine.dispose()
+    console.print(f"relink: {report.linked} shape(s) linked under {services.params.version}"
+                  + (f", {report.skipped} gone or re-described meanwhile" if report.skipped else ""))
 
 
 # ---- reindex ---------------------------------------------------------------------------------------------

@@ -26,7 +26,7 @@ from sparseshape import similarity
 from sparseshape.bof import MIN_SHAPE_DNA_VERTICES, l1_distances, shape_dna_distances
 from sparseshape.covariance import covariance_distances, partial_distances
 from sparseshape.distribution import d2_distances, partial_d2_distances
-from sparseshape.ranking import PRESET_RANKINGS, Ranking, fuse, without
+from sparseshape.ranking import PRESET_RANKINGS, Ranking, diffused, fuse, links_graph, without
 
 EXPIRED = "the query expired; search again"
 EXPLAIN_TOP = "top"  # search_upload's explain: the best match
@@ -65,7 +65,9 @@ class SearchResult:
     timing_ms: dict[str, float]
     explain: Explanation | None = None
     query_handle: str | None = None
-    ranking: str = "raw"  # "fused" (eq. 9 with the bag-of-features, `_ranking_scores`) or "raw" (eq. 9 alone)
+    # "fused" (eq. 9 with the global descriptors, `_ranking_scores`), "diffused" (fused, then walked over the
+    # library's neighbour links) or "raw" (eq. 9 alone)
+    ranking: str = "raw"
     ranking_reason: str | None = None  # why a query the preset would fuse was ranked raw
 
 
@@ -132,6 +134,27 @@ def search_similar(
     scoring (no connection is held while the scorer is busy). ``started`` as for ``search_upload``.
     """
     started = time.perf_counter() if started is None else started
+    similar = stored_query(services, session, shape_id, top_k, label)
+    return _rank(services, similar.candidates, similar.distances, 0.0, similar.score_s, top_k, similar.info,
+                 started, exclude_id=shape_id, own=similar.own)
+
+
+@dataclass(frozen=True)
+class StoredQuery:
+    """A stored shape scored as a query (`stored_query`): what /similar ranks, and `app.services.links` links."""
+
+    candidates: IndexSnapshot
+    distances: np.ndarray
+    score_s: float
+    info: QueryInfo
+    own: QueryGlobals
+
+
+def stored_query(
+    services: Services, session: Session, shape_id: int, top_k: int, label: str | None = None
+) -> StoredQuery:
+    """A stored shape's own descriptors scored against the index (with ``label``) for a top-``top_k`` of the
+    others; ``NotFound`` for an unknown shape, ``Conflict`` for one that is not ready. Closes the session."""
     shape = ShapeRepository(session).get(shape_id)
     if shape is None:
         raise NotFound(f"shape {shape_id} not found")
@@ -152,7 +175,7 @@ def search_similar(
     if at is not None:  # the covariance and D2 for partial queries too
         own = QueryGlobals(snapshot.bof[at] if complete else None, snapshot.shape_dna[at] if complete else None,
                            snapshot.covariance[at], snapshot.d2[at])
-    return _rank(services, candidates, distances, 0.0, score_s, top_k, info, started, exclude_id=shape_id, own=own)
+    return StoredQuery(candidates, distances, score_s, info, own)
 
 
 def explain_kept_query(services: Services, *, handle: str, shape_id: int) -> Explanation:
@@ -288,6 +311,7 @@ def _ranking_scores(
     positions: np.ndarray,
     query: QueryInfo,
     own: QueryGlobals,
+    diffuse: bool = True,
 ) -> tuple[np.ndarray, str, str | None]:
     """What ``positions`` are ranked by: eq. 9 (``"raw"``), or for a complete query under a preset that fuses,
     ``fuse(eq. 9, L1 bag-of-features distance, fusion, also=[(Shape-DNA distance, dna_fusion), (covariance
@@ -295,8 +319,9 @@ def _ranking_scores(
     row standardised over them (``"fused"``; +inf elsewhere, as the scorer's non-candidates). Without a Shape-DNA,
     a covariance or a D2 histogram for the query or some candidate (stored before it existed), the others keep
     their proportions (`without`). The
-    reason, when the preset fuses but this query is ranked raw or without one of them. A query with a boundary:
-    `_partial_scores`."""
+    reason, when the preset fuses but this query is ranked raw or without one of them. Under a preset that
+    diffuses (``Ranking.diffusion``) and with ``diffuse``, the fused scores re-ranked by a walk over the
+    candidates' neighbour links (`_diffused_scores`, ``"diffused"``). A query with a boundary: `_partial_scores`."""
     ranking = PRESET_RANKINGS[services.params.preset]
     query_bof, query_dna, query_covariance, query_d2 = own.bof, own.shape_dna, own.covariance, own.d2
     if query.boundary_vertices_excluded != 0:
@@ -345,7 +370,40 @@ def _ranking_scores(
     scores[scored] = fuse(
         distances[scored], l1_distances(query_bof, histograms), ranking.fusion, also=also, scale=ranking.fusion_scale
     )
-    return scores, "fused", reason
+    if ranking.diffusion == 0 or not diffuse:
+        return scores, "fused", reason
+    scores, walked, note = _diffused_scores(ranking, candidates, scores, scored)
+    reason = "; ".join(r for r in (reason, note) if r) or None
+    return scores, "diffused" if walked else "fused", reason
+
+
+def _diffused_scores(
+    ranking: Ranking, candidates: IndexSnapshot, scores: np.ndarray, scored: np.ndarray
+) -> tuple[np.ndarray, bool, str | None]:
+    """The fused ``scores`` of ``scored`` re-ranked by `sparseshape.ranking.diffused` over the graph of their
+    stored links among themselves (a link to a shape that is not a candidate of this query is dropped: the
+    evaluation's walk leaves the query's source and unscored shapes out the same way). The cascade scores a
+    shortlist above ``exhaustive_up_to`` shapes, so the walk never covers more than the candidates it kept.
+    A candidate not linked yet is ranked by its fused rank alone; with none linked, nothing is walked. Returns
+    the scores, whether they were walked, and what the reason should say."""
+    unlinked = ~candidates.linked[scored]
+    if unlinked.all():
+        return scores, False, ("no shape of the library is linked yet: ranked without the neighbour-graph "
+                               "diffusion; run `sparseshape relink`")
+    ids = candidates.ids[scored]  # ascending, as the positions are
+    neighbours = candidates.link_ids[scored].astype(np.int64)
+    at = np.minimum(np.searchsorted(ids, neighbours), ids.size - 1)
+    found = (neighbours >= 0) & (ids[at] == neighbours)
+    affinities = np.where(found, candidates.link_affinities[scored].astype(np.float64), 0.0)
+    graph = links_graph(np.where(found, at, -1), affinities)
+    walked = np.full(scores.shape, np.inf)
+    walked[scored] = diffused(scores[scored], graph, ranking.diffusion, ranking.diffusion_alpha,
+                              ranking.diffusion_blend, unlinked=unlinked if unlinked.any() else None)
+    note = None
+    if unlinked.any():
+        note = (f"{int(unlinked.sum())} of the {scored.size} candidates are not linked yet (stored since the last "
+                "relink): each ranked by its fused rank alone; run `sparseshape relink`")
+    return walked, True, note
 
 
 def _partial_scores(

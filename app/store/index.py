@@ -10,7 +10,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from datetime import datetime, timedelta
 from typing import Any
 
@@ -47,6 +47,13 @@ class IndexSnapshot:
     # its partial version's, zero rows where none
     d2: np.ndarray
     version_d2: np.ndarray
+    # (S, N_LINKS) int32 and float16: each shape's nearest others under the complete ranking (shape ids, -1 where
+    # none) and their affinities (`sparseshape.ranking.neighbour_links`, stored by `sparseshape relink`), which a
+    # diffusing ranking walks; and (S,) bool, whether a shape's links are known (False: not relinked since it was
+    # stored; `no_links`).
+    link_ids: np.ndarray
+    link_affinities: np.ndarray
+    linked: np.ndarray
 
     @property
     def size(self) -> int:
@@ -64,23 +71,28 @@ class IndexSnapshot:
         mask = self.labels == label
         return self if mask.all() else self.take(mask)
 
+    def columns(self) -> list[np.ndarray]:
+        """Every per-shape array, in the order of the fields (what the constructor takes)."""
+        return [getattr(self, f.name) for f in fields(self)]
+
     def take(self, mask: np.ndarray) -> IndexSnapshot:
-        return IndexSnapshot(
-            self.ids[mask],
-            np.ascontiguousarray(self.dictionaries[mask]),
-            self.labels[mask],
-            self.thumbnails[mask],
-            self.bof[mask],
-            self.shape_dna[mask],
-            self.covariance[mask],
-            self.version_covariance[mask],
-            self.d2[mask],
-            self.version_d2[mask],
-        )
+        return IndexSnapshot(*(np.ascontiguousarray(column[mask]) for column in self.columns()))
 
     def position(self, shape_id: int) -> int | None:
         pos = int(np.searchsorted(self.ids, shape_id))
         return pos if pos < self.size and self.ids[pos] == shape_id else None
+
+
+# Links per shape the index holds (`IndexSnapshot.link_ids`): the robust preset's diffusion links each shape to
+# its 5 nearest (`sparseshape.ranking.PRESET_RANKINGS`); a longer stored list is cut to its strongest 5. At 1M
+# shapes 15 MB of the index's memory.
+N_LINKS = 5
+
+
+def no_links(size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`IndexSnapshot`'s last three columns for ``size`` shapes none of which is linked."""
+    return (np.full((size, N_LINKS), -1, dtype=np.int32), np.zeros((size, N_LINKS), dtype=np.float16),
+            np.zeros(size, dtype=bool))
 
 
 def empty_snapshot(n_times: int = 10, n_atoms: int = 12) -> IndexSnapshot:
@@ -95,6 +107,7 @@ def empty_snapshot(n_times: int = 10, n_atoms: int = 12) -> IndexSnapshot:
         np.zeros((0, covariance_length(n_times)), dtype=np.float16),
         np.zeros((0, N_BINS), dtype=np.uint8),
         np.zeros((0, N_BINS), dtype=np.uint8),
+        *no_links(0),
     )
 
 
@@ -163,7 +176,7 @@ class ShapeIndex:
         query = self._searchable(
             Shape.id, Shape.label, Shape.thumbnail_key, Dictionary.data, Dictionary.n_times,
             Dictionary.n_atoms, Dictionary.bof, Dictionary.shape_dna, Dictionary.covariance,
-            Dictionary.version_covariance, Dictionary.d2, Dictionary.version_d2,
+            Dictionary.version_covariance, Dictionary.d2, Dictionary.version_d2, Dictionary.links,
         ).order_by(Shape.id)
         if self._watermark is not None and snap.size:
             query = query.where(Shape.updated_at >= self._watermark - timedelta(seconds=1))
@@ -193,17 +206,16 @@ class ShapeIndex:
         covariances = _vectors(fresh, "covariance", snap.covariance.shape[1]).astype(np.float16)
         versions = _vectors(fresh, "version_covariance", snap.covariance.shape[1]).astype(np.float16)
         d2s, version_d2s = _histograms(fresh, "d2"), _histograms(fresh, "version_d2")
+        link_ids, link_affinities, linked = _links(fresh)
+        new_columns = [new_ids, new_dicts, labels, thumbnails, bofs, dnas, covariances, versions, d2s, version_d2s,
+                       link_ids, link_affinities, linked]  # in the order of IndexSnapshot's fields
         added = ~np.isin(new_ids, snap.ids)
         if (keep | reread).all() and (snap.size == 0 or not added.any() or new_ids[added][0] > snap.ids[-1]):
             # the usual case: nothing gone and new shapes above every held id (they become ready in id order):
             # one copy, the re-read rows (the poll's overlap) overwritten in place, no reordering
             at = np.searchsorted(snap.ids, new_ids[~added])
             columns = []
-            for old, new in ((snap.ids, new_ids), (snap.dictionaries, new_dicts), (snap.labels, labels),
-                             (snap.thumbnails, thumbnails), (snap.bof, bofs),
-                             (snap.shape_dna, dnas), (snap.covariance, covariances),
-                             (snap.version_covariance, versions), (snap.d2, d2s),
-                             (snap.version_d2, version_d2s)):
+            for old, new in zip(snap.columns(), new_columns, strict=True):
                 if not old.size:  # the first load: no copy at all
                     columns.append(new)
                     continue
@@ -212,20 +224,11 @@ class ShapeIndex:
                 columns.append(column)
             self._snapshot = IndexSnapshot(*columns)
         else:
-            ids = np.concatenate([snap.ids[keep], new_ids])
-            order = np.argsort(ids, kind="stable")
-            self._snapshot = IndexSnapshot(
-                ids[order],
-                np.ascontiguousarray(np.concatenate([snap.dictionaries[keep], new_dicts])[order]),
-                np.concatenate([snap.labels[keep], labels])[order],
-                np.concatenate([snap.thumbnails[keep], thumbnails])[order],
-                np.concatenate([snap.bof[keep], bofs])[order],
-                np.concatenate([snap.shape_dna[keep], dnas])[order],
-                np.concatenate([snap.covariance[keep], covariances])[order],
-                np.concatenate([snap.version_covariance[keep], versions])[order],
-                np.concatenate([snap.d2[keep], d2s])[order],
-                np.concatenate([snap.version_d2[keep], version_d2s])[order],
-            )
+            order = np.argsort(np.concatenate([snap.ids[keep], new_ids]), kind="stable")
+            self._snapshot = IndexSnapshot(*(
+                np.ascontiguousarray(np.concatenate([old[keep], new])[order])
+                for old, new in zip(snap.columns(), new_columns, strict=True)
+            ))
         self._count, self._watermark = count, newest
 
     def remove(self, shape_id: int) -> None:
@@ -268,6 +271,26 @@ def _histograms(rows: Sequence[Any], column: str) -> np.ndarray:
         if blob is not None and len(blob) == N_BINS:
             out[i] = np.frombuffer(blob, dtype=np.uint8)
     return out
+
+
+def _links(rows: Sequence[Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(len(rows), N_LINKS) int32 shape ids (-1 where none) and float16 affinities from each row's ``links`` blob
+    (`app.services.links`: k int64 ids, then k float32 affinities, strongest first), and (len(rows),) bool:
+    whether the row has links at all (NULL: never relinked). Ids beyond int32 are dropped: they cannot be held."""
+    ids, affinities, linked = no_links(len(rows))
+    for i, r in enumerate(rows):
+        blob = r.links
+        if blob is None or len(blob) % 12:
+            continue
+        k = len(blob) // 12
+        neighbours = np.frombuffer(blob, dtype=np.int64, count=k)
+        weights = np.frombuffer(blob, dtype=np.float32, offset=8 * k)
+        fits = (neighbours >= 0) & (neighbours <= np.iinfo(np.int32).max)
+        neighbours, weights = neighbours[fits][:N_LINKS], weights[fits][:N_LINKS]
+        ids[i, : neighbours.size] = neighbours
+        affinities[i, : weights.size] = weights
+        linked[i] = True
+    return ids, affinities, linked
 
 
 def _shared(values: list[str | None]) -> list[str | None]:

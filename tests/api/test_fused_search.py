@@ -68,7 +68,8 @@ def test_complete_queries_are_fused_and_partial_ones_raw(make_settings, live_ser
 
     query = mesh_bytes("torus", 2)
     body = _search_all(service, query, len(ids))
-    assert body["ranking"] == "fused" and body["ranking_reason"] is None
+    # no shape linked yet (`sparseshape relink`, tests/api/test_diffused_search.py): fused, not walked
+    assert body["ranking"] == "fused" and "sparseshape relink" in body["ranking_reason"]
     order = [m["shape_id"] for m in body["matches"]]
     distances = np.array([m["distance"] for m in body["matches"]])
     query_mesh = load_mesh(query, "off")
@@ -167,7 +168,7 @@ def test_shape_dna_and_the_covariance_decide_between_candidates_that_eq9_and_the
 
     from app.services.queries import QueryInfo
     from app.services.search import QueryGlobals, _ranking_scores
-    from app.store.index import IndexSnapshot
+    from app.store.index import IndexSnapshot, no_links
 
     n = 3
     histograms = np.full((n, 64), 1 / 64, dtype=np.float32)
@@ -178,7 +179,7 @@ def test_shape_dna_and_the_covariance_decide_between_candidates_that_eq9_and_the
     candidates = IndexSnapshot(
         np.arange(1, n + 1), np.zeros((n, 10, 12), np.float32), np.array(["a"] * n, dtype=object),
         np.zeros(n, bool), histograms, dnas, covariances, covariances.copy(), np.full((n, N_BINS), 7, np.uint8),
-        np.full((n, N_BINS), 7, np.uint8),
+        np.full((n, N_BINS), 7, np.uint8), *no_links(n),
     )
     distances = np.array([0.1, 0.1, 0.1])
     services = SimpleNamespace(params=SimpleNamespace(preset="robust"))
@@ -191,7 +192,7 @@ def test_shape_dna_and_the_covariance_decide_between_candidates_that_eq9_and_the
         return _ranking_scores(services, candidates, distances, np.arange(n), query, own)
 
     scores, ranking, reason = rank()
-    assert ranking == "fused" and reason is None
+    assert ranking == "fused" and "relink" in reason  # none linked: not walked
     without_covariance, _, reason = rank(query_covariance=None)  # none for the query: Shape-DNA decides
     assert "covariance" in reason and int(np.argmin(without_covariance)) == 1
     assert not np.allclose(scores, without_covariance)  # the covariance counted when there was one
@@ -218,7 +219,7 @@ def test_a_partial_query_is_fused_with_the_nearer_of_each_candidates_own_and_ver
 
     from app.services.queries import QueryInfo
     from app.services.search import QueryGlobals, _ranking_scores
-    from app.store.index import IndexSnapshot
+    from app.store.index import IndexSnapshot, no_links
 
     n, length = 3, covariance_length(10)
     own = np.zeros((n, length), np.float16)
@@ -228,7 +229,7 @@ def test_a_partial_query_is_fused_with_the_nearer_of_each_candidates_own_and_ver
     candidates = IndexSnapshot(
         np.arange(1, n + 1), np.zeros((n, 10, 12), np.float32), np.array(["a"] * n, dtype=object),
         np.zeros(n, bool), np.full((n, 64), 1 / 64, np.float16), np.ones((n, N_SHAPE_DNA), np.float32), own,
-        versions, np.full((n, N_BINS), 7, np.uint8), np.full((n, N_BINS), 7, np.uint8),
+        versions, np.full((n, N_BINS), 7, np.uint8), np.full((n, N_BINS), 7, np.uint8), *no_links(n),
     )
     distances = np.array([0.1, 0.1, 0.1])
     services = SimpleNamespace(params=SimpleNamespace(preset="robust"))

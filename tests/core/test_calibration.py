@@ -196,12 +196,14 @@ def test_neighbour_links_are_what_the_library_graph_is_built_from():
     assert neighbours.shape == affinities.shape == (8, 2)
     assert neighbours[0].tolist() == [1, 2] and affinities[0, 0] == 1.0  # nearest first, itself never
     assert neighbours[7].tolist() == [-1, -1] and not affinities[7].any()
-    graph = library_graph(library, k=2)
-    np.testing.assert_allclose(graph.toarray(), links_graph(neighbours, affinities).toarray())
+    graph = library_graph(library, k=2)  # its affinities rounded to float16, as the service's index holds them
+    np.testing.assert_allclose(graph.toarray(), links_graph(neighbours, affinities).toarray(), rtol=1e-3)
+    rounded = links_graph(neighbours, affinities.astype(np.float16).astype(np.float64))
+    np.testing.assert_array_equal(graph.toarray(), rounded.toarray())
     np.testing.assert_allclose(graph.toarray(), graph.toarray().T)
     assert (graph.diagonal() == 1.0).all()
     assert not graph.toarray()[:4, 4:].any()  # no edge across the classes
-    assert graph[0, 1] == pytest.approx((1.0 + 1.0) / 2) and graph[0, 2] == pytest.approx(np.exp(-1.0) / 2)
+    assert graph[0, 1] == pytest.approx((1.0 + 1.0) / 2) and graph[0, 2] == pytest.approx(np.exp(-1.0) / 2, rel=1e-3)
 
 
 def test_diffusion_lifts_the_class_of_the_querys_neighbours_above_a_look_alike():
@@ -227,6 +229,18 @@ def test_diffusion_keeps_the_source_and_unscored_candidates_out():
     np.testing.assert_array_equal(diffused(query, rewired, k=2, exclude=0), ranked)
     rest = np.delete(ranked, [0, 4])
     assert ((rest >= 0) & (rest <= 5)).all()  # blended ranks among the six scored candidates
+
+
+def test_an_unlinked_candidate_is_ranked_by_its_distance_alone():
+    library = _two_classes()
+    query = np.array([1.0, 1.1, 3.0, 3.1, 2.0, 8.0, 8.0, 8.0])
+    graph = library_graph(library, 3)
+    unlinked = np.zeros(8, dtype=bool)
+    unlinked[[2, 4]] = True
+    walked = diffused(query, graph, k=2, unlinked=unlinked)
+    by_distance = np.argsort(np.argsort(query, kind="stable"), kind="stable")
+    np.testing.assert_array_equal(walked[unlinked], by_distance[unlinked])  # 2 and 4: their rank by distance
+    np.testing.assert_array_equal(walked[~unlinked], diffused(query, graph, k=2)[~unlinked])  # the others as before
 
 
 def test_diffusion_is_validated():

@@ -180,3 +180,31 @@ def test_shard_indexes_partition_the_library_by_id_and_follow_it_incrementally(s
     engine.dispose()
     with pytest.raises(ValueError, match="`shard` should be"):
         ShapeIndex(engine, "v1", shard=(3, 3))
+
+
+def test_links_are_read_cut_to_the_index_width_and_follow_a_relink(store):
+    from app.services.links import links_blob
+    from app.store.index import N_LINKS
+
+    writer, index = store
+    with transaction(writer) as session:
+        a, b, c = (_ready_shape(session, i, "cat") for i in (1, 2, 3))
+        session.execute(update(Dictionary).where(Dictionary.shape_id == a).values(
+            links=links_blob(np.array([b, c]), np.array([1.0, 0.25]))))
+        session.execute(update(Dictionary).where(Dictionary.shape_id == b).values(
+            links=links_blob(np.arange(100, 100 + N_LINKS + 2), np.linspace(1, 0.1, N_LINKS + 2))))
+        session.execute(update(Dictionary).where(Dictionary.shape_id == c).values(links=b""))  # none to link to
+    snap = index.refresh()
+    assert snap.link_ids.dtype == np.int32 and snap.link_affinities.dtype == np.float16
+    assert snap.link_ids[0].tolist() == [b, c] + [-1] * (N_LINKS - 2)
+    assert snap.link_affinities[0].tolist()[:3] == [1.0, 0.25, 0.0]
+    assert snap.link_ids[1].tolist() == list(range(100, 100 + N_LINKS))  # the strongest N_LINKS of a longer list
+    assert snap.linked.tolist() == [True, True, True] and (snap.link_ids[2] == -1).all()
+    with transaction(writer) as session:  # re-described: its links are gone until the next relink
+        ShapeRepository(session).put_dictionary(a, "v1", np.full((10, 12), 7, dtype=np.float32), 0.0)
+        session.execute(update(Shape).where(Shape.id == a).values(updated_at=utcnow()))
+    snap = index.refresh()
+    assert snap.linked.tolist() == [False, True, True] and (snap.link_ids[0] == -1).all()
+    assert snap.select(label="cat").linked.tolist() == [False, True, True]
+    index.remove(b)
+    assert index.snapshot().link_ids.shape == (2, N_LINKS) and index.snapshot().linked.tolist() == [False, True]

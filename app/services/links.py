@@ -1,0 +1,100 @@
+"""Each stored shape's neighbour links: its nearest others under the complete ranking, which the `robust` preset's
+ranking walks (`sparseshape.ranking.diffused`; docs/method.md "Complete queries: diffused over the library").
+
+A shape's links are its /similar ranking's first ``Ranking.diffusion`` shapes (fused, not diffused) with their
+Gaussian affinities (`sparseshape.ranking.neighbour_affinities`), stored in its dictionary row as k int64 ids
+then k float32 affinities. `relink` fills them for every ready shape that has none (``everything``: for all of
+them again, after the library grew: a shape's list never names shapes stored after it was made, though those
+link to it). One /similar search a shape.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from sqlalchemy import select, update
+
+from app.errors import Conflict, NotFound
+from app.services.container import Services
+from app.services.search import _ranking_scores, stored_query
+from app.store.db import transaction
+from app.store.models import Dictionary, Shape, ShapeStatus, utcnow
+from sparseshape.ranking import PRESET_RANKINGS, neighbour_affinities
+
+
+@dataclass(frozen=True)
+class RelinkReport:
+    linked: int  # shapes whose links were written
+    skipped: int  # shapes gone or no longer ready meanwhile
+
+
+def shape_links(services: Services, shape_id: int, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The shape's ``k`` nearest others (shape ids, strongest link first) and their affinities, under its
+    params version's complete ranking before any diffusion: what a diffusing ranking's graph holds for it."""
+    with services.reader() as session:
+        query = stored_query(services, session, shape_id, k)
+    candidates, distances = query.candidates, query.distances
+    positions = np.flatnonzero(candidates.ids != shape_id)
+    scores, _, _ = _ranking_scores(services, candidates, distances, positions, query.info, query.own, diffuse=False)
+    row = np.full(candidates.size, np.inf)
+    row[positions] = scores[positions]
+    affinities = neighbour_affinities(row, k)
+    linked = np.flatnonzero(affinities)
+    linked = linked[np.argsort(-affinities[linked], kind="stable")]
+    return candidates.ids[linked].astype(np.int64), affinities[linked].astype(np.float32)
+
+
+def links_blob(ids: np.ndarray, affinities: np.ndarray) -> bytes:
+    """The ``Dictionary.links`` bytes: the ids as int64, then the affinities as float32."""
+    return np.asarray(ids, dtype=np.int64).tobytes() + np.asarray(affinities, dtype=np.float32).tobytes()
+
+
+def relink(
+    services: Services,
+    *,
+    everything: bool = False,
+    progress: Callable[[int, int], None] | None = None,
+    batch: int = 200,
+) -> RelinkReport:
+    """Link every ready shape of this params version that has no links (``everything``: every one), ``batch``
+    shapes a transaction. The index is read once, before the first shape: its lists are made against one
+    library, as the evaluation's graph is. Each written row bumps its shape's ``updated_at``, so the API's index
+    reads the links at its next poll. ``progress(done, total)`` after each batch."""
+    k = PRESET_RANKINGS[services.params.preset].diffusion
+    if k == 0:
+        return RelinkReport(0, 0)
+    version = services.params.version
+    with services.reader() as session:
+        wanted = select(Dictionary.shape_id).join(Shape, Shape.id == Dictionary.shape_id).where(
+            Dictionary.params_version == version, Shape.status == ShapeStatus.READY,
+            Shape.params_version == version,
+        )
+        if not everything:
+            wanted = wanted.where(Dictionary.links.is_(None))
+        ids = list(session.scalars(wanted.order_by(Dictionary.shape_id)))
+    services.index.refresh(force=True)
+    linked = skipped = 0
+    for start in range(0, len(ids), batch):
+        rows = {}
+        for shape_id in ids[start : start + batch]:
+            try:
+                rows[shape_id] = links_blob(*shape_links(services, shape_id, k))
+            except (NotFound, Conflict):  # deleted or re-described since the list was read
+                skipped += 1
+        with transaction(services.writer) as session:
+            now = utcnow()
+            for shape_id, blob in rows.items():
+                written = session.execute(  # type: ignore[attr-defined]
+                    update(Dictionary)
+                    .where(Dictionary.shape_id == shape_id, Dictionary.params_version == version)
+                    .values(links=blob)
+                ).rowcount
+                if written:
+                    session.execute(update(Shape).where(Shape.id == shape_id).values(updated_at=now))
+                linked += int(bool(written))
+                skipped += int(not written)
+        if progress is not None:
+            progress(min(start + batch, len(ids)), len(ids))
+    return RelinkReport(linked, skipped)
