@@ -26,8 +26,10 @@ from app.api.asgi import StatusRecorder
 from app.errors import AppError, error_body
 from app.logs import configure_logging, request_id
 from app.services.container import Services, build_services
+from app.services.links import Linker
 from app.settings import Settings
 from app.store.repositories import ShapeRepository
+from sparseshape.ranking import PRESET_RANKINGS
 
 log = logging.getLogger("sparseshape.api")
 STATIC_DIR = Path(__file__).resolve().parent / "web" / "static"
@@ -50,11 +52,17 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             target=_refresh_loop, args=(services, stop), name="index-refresh", daemon=True
         )
         refresher.start()
+        linker = None
+        if settings.relink_interval_s > 0 and PRESET_RANKINGS[settings.preset].diffusion > 0:
+            linker = threading.Thread(target=_link_loop, args=(services, stop), name="linker", daemon=True)
+            linker.start()
         try:
             yield
         finally:
             stop.set()
             refresher.join(timeout=5)
+            if linker is not None:
+                linker.join(timeout=30)  # it stops between two shapes
             services.pool.shutdown()
             if services.shards is not None:
                 services.shards.close()
@@ -136,6 +144,18 @@ def _refresh_loop(services: Services, stop: threading.Event) -> None:
             services.index.refresh(force=True)
         except Exception:  # the database may be briefly unavailable; the next poll retries
             log.warning("search index refresh failed", exc_info=True)
+
+
+def _link_loop(services: Services, stop: threading.Event) -> None:
+    # new shapes are linked within about one interval of becoming searchable (`app.services.links.Linker`)
+    linker = Linker(services)
+    while not stop.wait(services.settings.relink_interval_s):
+        try:
+            report = linker.step(stop)
+            if report.linked:
+                log.info("linked %d shape(s)", report.linked)
+        except Exception:  # the database may be briefly unavailable; the next round retries
+            log.warning("relinking failed", exc_info=True)
 
 
 def _install_error_handlers(app: FastAPI) -> None:

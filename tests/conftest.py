@@ -147,6 +147,8 @@ TEST_DEFAULTS: dict[str, Any] = {
     "job_poll_s": 0.1,
     "job_backoff_s": 0.2,
     "index_refresh_s": 0.2,
+    # the API's linker off: a test sees the fused ranking until it relinks (tests/api/test_diffused_search.py)
+    "relink_interval_s": 0.0,
     "query_pool_size": 1,
     "log_level": "WARNING",
 }

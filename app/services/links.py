@@ -10,6 +10,7 @@ link to it). One /similar search a shape.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -57,11 +58,13 @@ def relink(
     everything: bool = False,
     progress: Callable[[int, int], None] | None = None,
     batch: int = 200,
+    stop: threading.Event | None = None,
 ) -> RelinkReport:
     """Link every ready shape of this params version that has no links (``everything``: every one), ``batch``
     shapes a transaction. The index is read once, before the first shape: its lists are made against one
     library, as the evaluation's graph is. Each written row bumps its shape's ``updated_at``, so the API's index
-    reads the links at its next poll. ``progress(done, total)`` after each batch."""
+    reads the links at its next poll. ``progress(done, total)`` after each batch; ``stop`` set: the rest is left
+    for the next call."""
     k = PRESET_RANKINGS[services.params.preset].diffusion
     if k == 0:
         return RelinkReport(0, 0)
@@ -79,6 +82,8 @@ def relink(
     for start in range(0, len(ids), batch):
         rows = {}
         for shape_id in ids[start : start + batch]:
+            if stop is not None and stop.is_set():
+                break
             try:
                 rows[shape_id] = links_blob(*shape_links(services, shape_id, k))
             except (NotFound, Conflict):  # deleted or re-described since the list was read
@@ -97,4 +102,33 @@ def relink(
                 skipped += int(not written)
         if progress is not None:
             progress(min(start + batch, len(ids)), len(ids))
+        if stop is not None and stop.is_set():
+            break
     return RelinkReport(linked, skipped)
+
+
+class Linker:
+    """The API's own relinking (``SPARSESHAPE_RELINK_INTERVAL_S``): what a newcomer's library needs to be ranked
+    as the evaluation ranks it, with no job to run. Each `step` links the shapes stored since the last, and every
+    shape again once the library has grown by a quarter since the last full pass (a list names only the shapes
+    that existed when it was made), while the library is small enough to score whole (``exhaustive_up_to``)."""
+
+    def __init__(self, services: Services) -> None:
+        self.services = services
+        self.full_size = 0  # the library's size at the last full pass
+
+    def step(self, stop: threading.Event | None = None) -> RelinkReport:
+        snapshot = self.services.index.snapshot()
+        size = snapshot.size
+        if size == 0:
+            return RelinkReport(0, 0)
+        if self.full_size == 0 and snapshot.linked.any():
+            self.full_size = size  # linked before this process started: taken as the last full pass
+        grown = 0 < self.full_size and 4 * size >= 5 * self.full_size
+        everything = grown and size <= self.services.settings.exhaustive_up_to
+        if not everything and snapshot.linked.all():
+            return RelinkReport(0, 0)
+        report = relink(self.services, everything=everything, batch=50, stop=stop)
+        if (everything or self.full_size == 0) and not (stop is not None and stop.is_set()):
+            self.full_size = size
+        return report

@@ -118,3 +118,27 @@ def test_relink_stores_each_shapes_nearest_and_complete_queries_walk_them(make_s
         time.sleep(0.2)
     assert body["ranking"] == "diffused" and f"1 of the {n + 1} candidates are not linked" in body["ranking_reason"]
     engine.dispose()
+
+
+def test_the_api_links_new_shapes_by_itself(make_settings, live_service):
+    """SPARSESHAPE_RELINK_INTERVAL_S (on by default, off in the other tests): no relink to run."""
+    settings = make_settings("sqlite", relink_interval_s=0.3)
+    service = live_service(settings)
+    ids = []
+    for kind in SHAPE_CLASSES:
+        for variant in (0, 1):
+            response = service.upload(mesh_bytes(kind, variant), f"{kind}{variant}.off", label=kind)
+            assert response.status_code == 202, response.text
+            ids.append(response.json()["id"])
+    service.wait_status(ids, "ready", timeout=180)
+    query = mesh_bytes("capsule", 3)
+    deadline = time.monotonic() + 30
+    while (body := _search(service, query, len(ids)))["ranking_reason"] is not None or len(body["matches"]) < 6:
+        assert time.monotonic() < deadline, f"not linked in time: {body['ranking_reason']}"
+        time.sleep(0.3)
+    assert body["ranking"] == "diffused"
+    engine = sa.create_engine(settings.resolved_database_url)
+    links = _links(engine)
+    engine.dispose()
+    # each linked to the shapes stored when it was (all of them once the library grew by a quarter)
+    assert all(links[i] is not None and 1 <= len(links[i][0]) <= RANKING.diffusion for i in ids)
