@@ -117,7 +117,7 @@ def index_bytes(dictionaries: np.ndarray, row_labels: list[str]) -> dict:
     covariance = np.full((S, covariance_length(dictionaries.shape[1])), np.nan, dtype=np.float16)
     d2 = np.zeros((S, N_BINS), dtype=np.uint8)
     link_ids = np.zeros((S, N_LINKS), dtype=np.int32)  # every shape linked: the walk's columns at their size
-    link_affinities = np.zeros((S, N_LINKS), dtype=np.float16)
+    link_affinities = np.zeros((S, N_LINKS), dtype=np.uint8)
     snapshot = IndexSnapshot(ids, dictionaries, labels, np.zeros(S, dtype=bool), bof, dna, covariance, covariance, d2,
                              d2, link_ids, link_affinities, np.ones(S, dtype=bool))
 

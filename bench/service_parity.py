@@ -82,9 +82,10 @@ class Paired:
 
 
 @contextmanager
-def temporary_service(preset: str, max_iter: int, top_k_max: int, workers: int) -> Iterator[str]:
+def temporary_service(preset: str, max_iter: int, top_k_max: int, workers: int) -> Iterator[tuple[str, dict]]:
     """uvicorn and `workers` worker processes on a fresh SQLite database, the preset with K-SVD's iteration cap
-    at `max_iter` (the evaluation's ``--max-iter``); yields the base URL."""
+    at `max_iter` (the evaluation's ``--max-iter``), the API's own linker off (`relink_all` links the whole set
+    at once, as the evaluation's graph is made); yields the base URL and the environment of its settings."""
     import socket
     import subprocess
 
@@ -97,7 +98,7 @@ def temporary_service(preset: str, max_iter: int, top_k_max: int, workers: int) 
         # the client rate limit is a per-client fairness rule; one bench client would only wait on it
         settings = Settings(data_dir=Path(tmp), preset=preset, ksvd_max_iter=max_iter, top_k_max=top_k_max,
                             log_level="WARNING",
-                            index_refresh_s=0.2, client_rate_per_s=0)
+                            index_refresh_s=0.2, client_rate_per_s=0, relink_interval_s=0)
         upgrade(settings)
         env = {k: v for k, v in os.environ.items() if not k.startswith("SPARSESHAPE_")} | settings.environment()
         env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
@@ -121,7 +122,7 @@ def temporary_service(preset: str, max_iter: int, top_k_max: int, workers: int) 
                 if time.monotonic() > deadline or processes[0].poll() is not None:
                     raise RuntimeError("the temporary API did not become ready")
                 time.sleep(0.2)
-            yield url
+            yield url, env
         finally:
             for process in processes:
                 process.terminate()
@@ -161,6 +162,18 @@ def ingest(client: Client, folder: Path, rows: list[tuple[str, str]], version: s
     return ids
 
 
+def relink_all(env: dict) -> None:
+    """`sparseshape relink --all` on the temporary service's database: every shape's links made against the
+    whole set, as the evaluation's graph is (the API's linker, off here, makes them as shapes arrive)."""
+    import subprocess
+
+    done = subprocess.run([sys.executable, "-c", "from app.cli import main; main()", "relink", "--all"], env=env,
+                          cwd=ROOT, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise SystemExit(f"relink failed: {done.stdout}{done.stderr}")
+    print(done.stdout.strip().splitlines()[-1], file=sys.stderr)
+
+
 def wait_for_index(client: Client, size: int, probe: tuple[np.ndarray, np.ndarray], timeout: float = 60) -> None:
     """Until the query process's index holds `size` shapes (it refreshes on a timer)."""
     deadline = time.monotonic() + timeout
@@ -170,6 +183,18 @@ def wait_for_index(client: Client, size: int, probe: tuple[np.ndarray, np.ndarra
             return
         if time.monotonic() > deadline:
             raise SystemExit(f"the service's index holds {held} shapes, not the {size} of the set")
+        time.sleep(0.5)
+
+
+def wait_for_links(client: Client, probe: tuple[np.ndarray, np.ndarray], timeout: float = 60) -> None:
+    """Until the query process's index holds the links (a complete search walked and names no unlinked shape)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        result = client.search(probe, top_k=1)
+        if result.ranking == "diffused" and not result.ranking_reason:
+            return
+        if time.monotonic() > deadline:
+            raise SystemExit(f"the service's index has not read the links: {result.ranking}, {result.ranking_reason}")
         time.sleep(0.5)
 
 
@@ -346,13 +371,16 @@ def main(argv: list[str] | None = None) -> int:
     started = time.monotonic()
     params = report["params"]
     with ExitStack() as stack:
-        url = args.api or stack.enter_context(
+        url, env = (args.api, None) if args.api else stack.enter_context(
             temporary_service(params["preset"], int(params["max_iter"]), top_k, args.workers)
         )
         client = stack.enter_context(Client(url, timeout=600))
         ids = ingest(client, args.folder, rows, report["params_version"], timeout=60.0 * len(rows))
         probe = load_mesh(args.folder / "meshes" / files[0])
         wait_for_index(client, len(rows), (probe.vertices, probe.faces))
+        if env is not None:  # (--api: run `sparseshape relink --all` on it first)
+            relink_all(env)
+            wait_for_links(client, (probe.vertices, probe.faces))
         print(f"{len(rows)} shapes ingested and indexed ({time.monotonic() - started:.0f} s)", file=sys.stderr)
 
         def run(item: tuple[tuple[str, str], list[dict[str, Any]]]) -> list[Paired]:

@@ -418,11 +418,17 @@ def links_graph(neighbours: np.ndarray, affinities: np.ndarray) -> sparse.csr_ma
     return ((links + links.T) / 2 + sparse.identity(n, format="csr")).tocsr()
 
 
+def affinity_levels(affinities: np.ndarray) -> np.ndarray:
+    """Affinities in [0, 1] as uint8 255ths, as the service's index holds them (`app.store.index`: 5 bytes a shape);
+    ``levels / 255`` is what a graph is built from."""
+    return np.round(np.clip(np.asarray(affinities, dtype=np.float64), 0.0, 1.0) * 255).astype(np.uint8)
+
+
 def library_graph(library: np.ndarray, k: int) -> sparse.csr_matrix:
-    """`links_graph` of the library's own `neighbour_links`, the affinities rounded to float16 as the service's
-    index holds them (`app.store.index`)."""
+    """`links_graph` of the library's own `neighbour_links`, the affinities rounded as the service holds them
+    (`affinity_levels`)."""
     neighbours, affinities = neighbour_links(library, k)
-    return links_graph(neighbours, affinities.astype(np.float32).astype(np.float16).astype(np.float64))
+    return links_graph(neighbours, affinity_levels(affinities) / 255)
 
 
 def diffused(

@@ -125,7 +125,9 @@ class Match:
 
 @dataclass(frozen=True)
 class SearchResult:
-    """Matches by ascending distance, what the API reported about the query, and timings (milliseconds)."""
+    """Matches in the service's order, what the API reported about the query, and timings (milliseconds).
+    ``ranking``: what ordered the matches ("diffused", "fused" or "raw": eq. 9 alone, each match's ``distance``
+    in every case); ``ranking_reason``: why a query was ranked with less than its preset would use."""
 
     matches: list[Match]
     query: dict[str, Any]
@@ -134,6 +136,8 @@ class SearchResult:
     timing_ms: dict[str, float] = field(default_factory=dict)
     explain: dict[str, Any] | None = None
     raw: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
+    ranking: str | None = None
+    ranking_reason: str | None = None
 
     @classmethod
     def from_json(cls, data: Mapping[str, Any]) -> SearchResult:
@@ -145,6 +149,8 @@ class SearchResult:
             timing_ms=dict(data.get("timing_ms") or {}),
             explain=data.get("explain"),
             raw=dict(data),
+            ranking=data.get("ranking"),
+            ranking_reason=data.get("ranking_reason"),
         )
 
     def to_json(self) -> dict[str, Any]:

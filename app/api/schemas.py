@@ -213,7 +213,9 @@ class SearchResponse(BaseModel):
         "(`sparseshape relink` stores them); 'raw', eq. 9 alone. A match's distance is eq. 9 in every case",
     )
     ranking_reason: str | None = Field(
-        default=None, description="why a query the preset would fuse was ranked raw (absent otherwise)"
+        default=None,
+        description="why a query was ranked with less than its preset uses (eq. 9 alone, a fusion without one of "
+        "its rows, or candidates not walked because `sparseshape relink` has not linked them yet); absent otherwise",
     )
 
     @classmethod

@@ -394,7 +394,7 @@ def _diffused_scores(
     neighbours = candidates.link_ids[scored].astype(np.int64)
     at = np.minimum(np.searchsorted(ids, neighbours), ids.size - 1)
     found = (neighbours >= 0) & (ids[at] == neighbours)
-    affinities = np.where(found, candidates.link_affinities[scored].astype(np.float64), 0.0)
+    affinities = np.where(found, candidates.link_affinities[scored] / 255, 0.0)  # `affinity_levels`
     graph = links_graph(np.where(found, at, -1), affinities)
     walked = np.full(scores.shape, np.inf)
     walked[scored] = diffused(scores[scored], graph, ranking.diffusion, ranking.diffusion_alpha,

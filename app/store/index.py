@@ -22,6 +22,7 @@ from app.store.models import Dictionary, Shape, ShapeStatus
 from sparseshape.bof import N_SHAPE_DNA, N_WORDS
 from sparseshape.covariance import covariance_length
 from sparseshape.distribution import N_BINS
+from sparseshape.ranking import affinity_levels
 
 
 @dataclass(frozen=True)
@@ -47,8 +48,9 @@ class IndexSnapshot:
     # its partial version's, zero rows where none
     d2: np.ndarray
     version_d2: np.ndarray
-    # (S, N_LINKS) int32 and float16: each shape's nearest others under the complete ranking (shape ids, -1 where
-    # none) and their affinities (`sparseshape.ranking.neighbour_links`, stored by `sparseshape relink`), which a
+    # (S, N_LINKS) int32 and uint8: each shape's nearest others under the complete ranking (shape ids, -1 where
+    # none) and their affinities in 255ths (`sparseshape.ranking.neighbour_links`, `affinity_levels`; stored by
+    # `sparseshape relink`), which a
     # diffusing ranking walks; and (S,) bool, whether a shape's links are known (False: not relinked since it was
     # stored; `no_links`).
     link_ids: np.ndarray
@@ -85,13 +87,13 @@ class IndexSnapshot:
 
 # Links per shape the index holds (`IndexSnapshot.link_ids`): the robust preset's diffusion links each shape to
 # its 5 nearest (`sparseshape.ranking.PRESET_RANKINGS`); a longer stored list is cut to its strongest 5. At 1M
-# shapes 15 MB of the index's memory.
+# shapes 26 MB of the index's memory (ids 20, affinities 5, the linked flags 1).
 N_LINKS = 5
 
 
 def no_links(size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """`IndexSnapshot`'s last three columns for ``size`` shapes none of which is linked."""
-    return (np.full((size, N_LINKS), -1, dtype=np.int32), np.zeros((size, N_LINKS), dtype=np.float16),
+    return (np.full((size, N_LINKS), -1, dtype=np.int32), np.zeros((size, N_LINKS), dtype=np.uint8),
             np.zeros(size, dtype=bool))
 
 
@@ -274,7 +276,8 @@ def _histograms(rows: Sequence[Any], column: str) -> np.ndarray:
 
 
 def _links(rows: Sequence[Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(len(rows), N_LINKS) int32 shape ids (-1 where none) and float16 affinities from each row's ``links`` blob
+    """(len(rows), N_LINKS) int32 shape ids (-1 where none) and uint8 affinities (`affinity_levels`) from each
+    row's ``links`` blob
     (`app.services.links`: k int64 ids, then k float32 affinities, strongest first), and (len(rows),) bool:
     whether the row has links at all (NULL: never relinked). Ids beyond int32 are dropped: they cannot be held."""
     ids, affinities, linked = no_links(len(rows))
@@ -288,7 +291,7 @@ def _links(rows: Sequence[Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         fits = (neighbours >= 0) & (neighbours <= np.iinfo(np.int32).max)
         neighbours, weights = neighbours[fits][:N_LINKS], weights[fits][:N_LINKS]
         ids[i, : neighbours.size] = neighbours
-        affinities[i, : weights.size] = weights
+        affinities[i, : weights.size] = affinity_levels(weights)
         linked[i] = True
     return ids, affinities, linked
 

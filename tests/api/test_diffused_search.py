@@ -16,7 +16,7 @@ from sparseshape import describe_query, load_mesh
 from sparseshape.bof import global_descriptors, l1_distances, shape_dna_distances
 from sparseshape.covariance import covariance_distances, log_covariance
 from sparseshape.distribution import d2_distances, d2_histogram
-from sparseshape.ranking import PRESET_RANKINGS, diffused, fuse, links_graph
+from sparseshape.ranking import PRESET_RANKINGS, affinity_levels, diffused, fuse, links_graph
 from tests.conftest import SHAPE_CLASSES, mesh_bytes
 from tests.reliability.test_backup import cli
 
@@ -104,7 +104,7 @@ def test_relink_stores_each_shapes_nearest_and_complete_queries_walk_them(make_s
     fused = fuse(distances, bof, RANKING.fusion, also=also, scale=RANKING.fusion_scale)
     at = {shape_id: position for position, shape_id in enumerate(order)}
     neighbours = np.array([[at[j] for j in links[i][0]] for i in order])
-    affinities = np.stack([links[i][1] for i in order]).astype(np.float16).astype(np.float64)
+    affinities = affinity_levels(np.stack([links[i][1] for i in order])) / 255  # as the index holds them
     walked = diffused(fused, links_graph(neighbours, affinities), k, RANKING.diffusion_alpha, RANKING.diffusion_blend)
     assert order == np.array(order)[np.lexsort((order, walked))].tolist()
 

@@ -5,6 +5,7 @@ import pytest
 
 from sparseshape.ranking import (
     Ranking,
+    affinity_levels,
     calibrate,
     calibration_stats,
     diffused,
@@ -196,14 +197,14 @@ def test_neighbour_links_are_what_the_library_graph_is_built_from():
     assert neighbours.shape == affinities.shape == (8, 2)
     assert neighbours[0].tolist() == [1, 2] and affinities[0, 0] == 1.0  # nearest first, itself never
     assert neighbours[7].tolist() == [-1, -1] and not affinities[7].any()
-    graph = library_graph(library, k=2)  # its affinities rounded to float16, as the service's index holds them
-    np.testing.assert_allclose(graph.toarray(), links_graph(neighbours, affinities).toarray(), rtol=1e-3)
-    rounded = links_graph(neighbours, affinities.astype(np.float16).astype(np.float64))
+    graph = library_graph(library, k=2)  # its affinities in 255ths, as the service's index holds them
+    np.testing.assert_allclose(graph.toarray(), links_graph(neighbours, affinities).toarray(), atol=1 / 255)
+    rounded = links_graph(neighbours, affinity_levels(affinities) / 255)
     np.testing.assert_array_equal(graph.toarray(), rounded.toarray())
     np.testing.assert_allclose(graph.toarray(), graph.toarray().T)
     assert (graph.diagonal() == 1.0).all()
     assert not graph.toarray()[:4, 4:].any()  # no edge across the classes
-    assert graph[0, 1] == pytest.approx((1.0 + 1.0) / 2) and graph[0, 2] == pytest.approx(np.exp(-1.0) / 2, rel=1e-3)
+    assert graph[0, 1] == pytest.approx((1.0 + 1.0) / 2) and graph[0, 2] == pytest.approx(np.exp(-1.0) / 2, abs=1 / 255)
 
 
 def test_diffusion_lifts_the_class_of_the_querys_neighbours_above_a_look_alike():

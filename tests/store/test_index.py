@@ -195,9 +195,9 @@ def test_links_are_read_cut_to_the_index_width_and_follow_a_relink(store):
             links=links_blob(np.arange(100, 100 + N_LINKS + 2), np.linspace(1, 0.1, N_LINKS + 2))))
         session.execute(update(Dictionary).where(Dictionary.shape_id == c).values(links=b""))  # none to link to
     snap = index.refresh()
-    assert snap.link_ids.dtype == np.int32 and snap.link_affinities.dtype == np.float16
+    assert snap.link_ids.dtype == np.int32 and snap.link_affinities.dtype == np.uint8  # 255ths
     assert snap.link_ids[0].tolist() == [b, c] + [-1] * (N_LINKS - 2)
-    assert snap.link_affinities[0].tolist()[:3] == [1.0, 0.25, 0.0]
+    assert snap.link_affinities[0].tolist()[:3] == [255, 64, 0]
     assert snap.link_ids[1].tolist() == list(range(100, 100 + N_LINKS))  # the strongest N_LINKS of a longer list
     assert snap.linked.tolist() == [True, True, True] and (snap.link_ids[2] == -1).all()
     with transaction(writer) as session:  # re-described: its links are gone until the next relink
