@@ -12,7 +12,7 @@ app = typer.Typer(
 )
 
 # server: serve/worker/migrate; client_cmds: ingest/search/status; evaluate: offline evaluation;
-# admin: keys/requeue/doctor/reindex; backup: backup/restore.
+# admin: keys/requeue/doctor/reindex/relink; backup: backup/restore.
 for _module in (server, client_cmds, evaluate, admin, backup):
     _module.register(app)
 
