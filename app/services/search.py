@@ -30,6 +30,8 @@ from sparseshape.ranking import PRESET_RANKINGS, Ranking, diffused, fuse, links_
 
 EXPIRED = "the query expired; search again"
 EXPLAIN_TOP = "top"  # search_upload's explain: the best match
+# what a ranking reason says of shapes not linked yet (`app.services.links`)
+LINKED_SOON = "the API links new shapes every SPARSESHAPE_RELINK_INTERVAL_S seconds, `sparseshape relink` at once"
 
 
 @dataclass(frozen=True)
@@ -68,7 +70,7 @@ class SearchResult:
     # "fused" (eq. 9 with the global descriptors, `_ranking_scores`), "diffused" (fused, then walked over the
     # library's neighbour links) or "raw" (eq. 9 alone)
     ranking: str = "raw"
-    ranking_reason: str | None = None  # why a query the preset would fuse was ranked raw
+    ranking_reason: str | None = None  # why a query was ranked with less than its preset uses
 
 
 def search_upload(
@@ -388,8 +390,8 @@ def _diffused_scores(
     the scores, whether they were walked, and what the reason should say."""
     unlinked = ~candidates.linked[scored]
     if unlinked.all():
-        return scores, False, ("no shape of the library is linked yet: ranked without the neighbour-graph "
-                               "diffusion; run `sparseshape relink`")
+        return scores, False, ("no shape of the library is linked yet: ranked without the walk over the "
+                               f"neighbour links; {LINKED_SOON}")
     ids = candidates.ids[scored]  # ascending, as the positions are
     neighbours = candidates.link_ids[scored].astype(np.int64)
     at = np.minimum(np.searchsorted(ids, neighbours), ids.size - 1)
@@ -402,7 +404,7 @@ def _diffused_scores(
     note = None
     if unlinked.any():
         note = (f"{int(unlinked.sum())} of the {scored.size} candidates are not linked yet (stored since the last "
-                "relink): each ranked by its fused rank alone; run `sparseshape relink`")
+                f"relink): each ranked by its fused rank alone; {LINKED_SOON}")
     return walked, True, note
 
 
