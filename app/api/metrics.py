@@ -42,8 +42,12 @@ class _StoreCollector(Collector):
             families = []
         up.add_metric([], 1.0 if families else 0.0)
         index = GaugeMetricFamily("sparseshape_index_size", "Dictionaries in the search index")
-        index.add_metric([], services.index.snapshot().size)  # type: ignore[attr-defined]
-        yield from (*families, up, index)
+        snapshot = services.index.snapshot()  # type: ignore[attr-defined]
+        index.add_metric([], snapshot.size)
+        unlinked = GaugeMetricFamily("sparseshape_index_unlinked",
+                                     "Shapes in the search index without neighbour links yet (app.services.links)")
+        unlinked.add_metric([], int((~snapshot.linked).sum()))
+        yield from (*families, up, index, unlinked)
 
     def _store_families(self, services: object) -> list[GaugeMetricFamily | HistogramMetricFamily]:
         jobs = GaugeMetricFamily("sparseshape_jobs", "Jobs (queue depth) by status", labels=["status"])

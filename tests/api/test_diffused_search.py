@@ -117,6 +117,7 @@ def test_relink_stores_each_shapes_nearest_and_complete_queries_walk_them(make_s
         assert time.monotonic() < deadline, "the index did not pick up the new shape"
         time.sleep(0.2)
     assert body["ranking"] == "diffused" and f"1 of the {n + 1} candidates are not linked" in body["ranking_reason"]
+    assert "sparseshape_index_unlinked 1.0" in service.client.get("/metrics").text  # what an operator watches
     engine.dispose()
 
 
