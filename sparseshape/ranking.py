@@ -104,6 +104,9 @@ class Ranking:
         How much of the mass moves on at each step (the rest returns to the query's nearest).
     diffusion_blend : float in [0, 1]
         The share of the query's own ranking in the result; the diffused ranking has the rest.
+    partial_smoothing : float in [0, 1)
+        For queries with a boundary: each candidate's score blended with the mean score of its neighbours in the
+        library's graph (`smoothed`, links as for ``diffusion``, 5 when that is 0); 0: off.
     symmetric : bool
         Rank a complete query (no boundary) by the mean of both directions of eq. 9: the query's descriptors
         under the candidate's dictionary and the candidate's descriptors under the query's (`symmetrised`). A hub
@@ -132,6 +135,7 @@ class Ranking:
     diffusion_partial: bool = False
     diffusion_alpha: float = 0.5
     diffusion_blend: float = 0.5
+    partial_smoothing: float = 0.0
 
     def __post_init__(self) -> None:
         if self.fusion_scale not in FUSION_SCALES:
@@ -180,6 +184,8 @@ class Ranking:
             raise ValueError(f"diffusion_alpha must be in [0, 1); got {self.diffusion_alpha}")
         if not 0 <= self.diffusion_blend <= 1:
             raise ValueError(f"diffusion_blend must be in [0, 1]; got {self.diffusion_blend}")
+        if not 0 <= self.partial_smoothing < 1:
+            raise ValueError(f"partial_smoothing must be in [0, 1); got {self.partial_smoothing}")
 
     def calibrates(self, has_boundary: bool) -> bool:
         """Whether a query with (or without) a boundary is ranked by calibrated distances."""
@@ -484,6 +490,30 @@ def diffused(
         out[candidates[alone]] = distance_rank[alone]
     if exclude is not None:
         out[exclude] = distances[exclude]
+    return out
+
+
+def smoothed(
+    scores: np.ndarray, graph: np.ndarray | sparse.spmatrix, weight: float, exclude: int | None = None
+) -> np.ndarray:
+    """``(1 - weight) * s + weight * (W s)``: each candidate's score blended with the affinity-weighted mean of its
+    own and its graph neighbours' scores (``W``: ``graph`` over the candidates with a finite score, ``exclude``
+    left out, rows normalised). A candidate whose classmates are near the query too moves up, a look-alike whose
+    neighbours are far moves down; one without neighbours keeps its score. ``exclude`` and non-finite scores are
+    returned as they were. The scores should share a scale across candidates (fused ones do)."""
+    scores = np.asarray(scores, dtype=np.float64)
+    usable = np.isfinite(scores)
+    if exclude is not None:
+        usable[exclude] = False
+    out = scores.copy()
+    if weight == 0 or not usable.any():
+        return out
+    keep = sparse.diags(usable.astype(np.float64))
+    walk = keep @ sparse.csr_matrix(graph) @ keep
+    degree = np.asarray(walk.sum(axis=1)).ravel()
+    values = np.where(usable, scores, 0.0)
+    mean = np.divide(walk @ values, degree, out=values.copy(), where=degree > 0)
+    out[usable] = (1 - weight) * scores[usable] + weight * mean[usable]
     return out
 
 

@@ -65,6 +65,7 @@ from sparseshape.ranking import (
     fuse,
     library_graph,
     mutual_proximity,
+    smoothed,
     symmetrised,
 )
 
@@ -262,7 +263,7 @@ def run_evaluation(
         complete = library = None
         if "complete" in plan.kinds or ranking.calibration != "none" or ranking.expansion > 0 or (
             ranking.diffusion and ranking.diffusion_partial
-        ):
+        ) or ranking.partial_smoothing > 0:
             with run.timed("complete"):
                 complete = _score(run, stack, [r["descriptors"] for _, r in database], "complete shapes")
         calibrator = _calibrator(run, stack, complete, [s.sha256 for s, _ in database])
@@ -391,7 +392,10 @@ def _partial_queries(
     partial_d2 = _partial_distributions(run, database, db_d2, [task[0] for task in tasks])
     labels = np.array([s.label for s, _ in database])
     walks = run.ranking.diffusion > 0 and run.ranking.diffusion_partial
-    graph = library_graph(library, run.ranking.diffusion) if walks and library is not None else None
+    smooths = run.ranking.partial_smoothing > 0
+    graph = None
+    if (walks or smooths) and library is not None:
+        graph = library_graph(library, run.ranking.diffusion or 5)
     records = []
     for position, ((i, kind), levels) in enumerate(zip(jobs, results, strict=True)):
         shape = database[i][0]
@@ -419,7 +423,9 @@ def _partial_queries(
             if run.ranking.expansion > 0:
                 assert library is not None
                 ours = expanded(ours, library, run.ranking.expansion, run.ranking.expansion_weight, exclude=i)
-            if graph is not None:
+            if graph is not None and smooths:  # the source left out: its own original is not a neighbour to vote
+                ours = smoothed(ours, graph, run.ranking.partial_smoothing, exclude=i)
+            if graph is not None and walks:
                 ours = _diffused(run.ranking, ours, graph, i)
             distances = {"ours": ours, "hks_bof": bof, "shape_dna": dna}
             records.append(_partial_record(shape, kind, level, plan, distances, labels, i))

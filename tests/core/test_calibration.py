@@ -16,6 +16,7 @@ from sparseshape.ranking import (
     mutual_proximity,
     neighbour_affinities,
     neighbour_links,
+    smoothed,
     standardised,
     symmetrised,
     trimmed_mean,
@@ -242,6 +243,25 @@ def test_an_unlinked_candidate_is_ranked_by_its_distance_alone():
     by_distance = np.argsort(np.argsort(query, kind="stable"), kind="stable")
     np.testing.assert_array_equal(walked[unlinked], by_distance[unlinked])  # 2 and 4: their rank by distance
     np.testing.assert_array_equal(walked[~unlinked], diffused(query, graph, k=2)[~unlinked])  # the others as before
+
+
+def test_smoothing_moves_up_the_candidate_whose_classmates_are_near_too():
+    library = _two_classes()
+    graph = library_graph(library, 3)
+    scores = np.array([0.5, 1.0, 1.1, 1.2, 0.4, 3.0, 3.1, 3.2])  # 4, of the far class, is the nearest alone
+    assert int(np.argmin(scores)) == 4
+    out = smoothed(scores, graph, 0.5)
+    assert int(np.argmin(out)) == 0  # its neighbours 1-3 are near too; 4's are far
+    np.testing.assert_array_equal(smoothed(scores, graph, 0.0), scores)
+    alone = np.eye(8)  # no neighbours: every score as it was
+    np.testing.assert_allclose(smoothed(scores, alone, 0.5), scores)
+    left_out = smoothed(scores, graph, 0.5, exclude=0)
+    assert left_out[0] == scores[0]
+    rewired = graph.toarray()
+    rewired[0, 1:] = rewired[1:, 0] = 5.0  # the source's links do not vote
+    np.testing.assert_allclose(smoothed(scores, rewired, 0.5, exclude=0), left_out)
+    with pytest.raises(ValueError, match="partial_smoothing"):
+        Ranking(partial_smoothing=1.0)
 
 
 def test_diffusion_is_validated():
