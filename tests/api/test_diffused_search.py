@@ -17,21 +17,16 @@ from sparseshape.bof import global_descriptors, l1_distances, shape_dna_distance
 from sparseshape.covariance import covariance_distances, log_covariance
 from sparseshape.distribution import d2_distances, d2_histogram
 from sparseshape.ranking import PRESET_RANKINGS, affinity_levels, diffused, fuse, links_graph
+from tests.api.test_fused_search import _stored
 from tests.conftest import SHAPE_CLASSES, mesh_bytes
 from tests.reliability.test_backup import cli
 
 RANKING = PRESET_RANKINGS["robust"]
 
 
-def _column(engine: sa.Engine, column: str, dtype: type = np.float32) -> dict[int, np.ndarray | None]:
-    with engine.connect() as connection:
-        rows = connection.execute(sa.text(f"SELECT shape_id, {column} AS v FROM dictionaries")).all()
-    return {int(r.shape_id): None if r.v is None else np.frombuffer(r.v, dtype=dtype) for r in rows}
-
-
 def _links(engine: sa.Engine) -> dict[int, tuple[list[int], np.ndarray] | None]:
     out: dict[int, tuple[list[int], np.ndarray] | None] = {}
-    for shape_id, blob in _column(engine, "links", np.uint8).items():
+    for shape_id, blob in _stored(engine, "links", np.uint8).items():
         if blob is None:
             out[shape_id] = None
             continue
@@ -92,8 +87,8 @@ def test_relink_stores_each_shapes_nearest_and_complete_queries_walk_them(make_s
     params = settings.params()
     mesh = load_mesh(query, "off")
     own = global_descriptors(mesh)
-    stored = {c: _column(engine, c) for c in ("bof", "shape_dna", "covariance")}
-    d2s = _column(engine, "d2", np.uint8)
+    stored = {c: _stored(engine, c) for c in ("bof", "shape_dna", "covariance")}
+    d2s = _stored(engine, "d2", np.uint8)
     also = [
         (shape_dna_distances(own.shape_dna, np.stack([stored["shape_dna"][i] for i in order]))[0], RANKING.dna_fusion),
         (covariance_distances(log_covariance(describe_query(mesh, params).descriptors),
