@@ -62,10 +62,12 @@ class Settings(BaseSettings):
     # coarse-to-fine (`sparseshape.cascade`, docs/method.md §5): the same top results, in a fraction of the time.
     exhaustive_up_to: int = 5_000
     # neighbour links (`app.services.links`): every this many seconds the API links the ready shapes that have
-    # none, and links every shape again once the library has grown by a quarter since it last did, up to
-    # exhaustive_up_to shapes (above, `sparseshape relink --all` is a batch job). 0: off (several API processes
-    # would each do it: run `sparseshape relink` from one place instead).
+    # none, and links every shape again once the library has doubled since it last did, while it holds at most
+    # relink_all_up_to shapes (a full pass is one /similar search a shape; above, `sparseshape relink --all` is
+    # a batch job to schedule). 0: off (several API processes would each do it: run `sparseshape relink` from
+    # one place instead).
     relink_interval_s: float = 5.0
+    relink_all_up_to: int = 2_000
 
     # sharded scoring (issue 14 part 2; docs/architecture.md "Sharded scoring on Ray"). "local": the API process
     # scores every query itself. "ray": SPARSESHAPE_RAY_SHARDS actors on the Ray cluster at SPARSESHAPE_RAY_ADDRESS

@@ -110,8 +110,9 @@ def relink(
 class Linker:
     """The API's own relinking (``SPARSESHAPE_RELINK_INTERVAL_S``): what a newcomer's library needs to be ranked
     as the evaluation ranks it, with no job to run. Each `step` links the shapes stored since the last, and every
-    shape again once the library has grown by a quarter since the last full pass (a list names only the shapes
-    that existed when it was made), while the library is small enough to score whole (``exhaustive_up_to``)."""
+    shape again once the library has doubled since the last full pass (a list names only the shapes that existed
+    when it was made), while it holds at most ``relink_all_up_to`` shapes: the full passes of a library grown to
+    N cost about 2N searches in all, and a larger one's is a batch job (`sparseshape relink --all`)."""
 
     def __init__(self, services: Services) -> None:
         self.services = services
@@ -124,8 +125,8 @@ class Linker:
             return RelinkReport(0, 0)
         if self.full_size == 0 and snapshot.linked.any():
             self.full_size = size  # linked before this process started: taken as the last full pass
-        grown = 0 < self.full_size and 4 * size >= 5 * self.full_size
-        everything = grown and size <= self.services.settings.exhaustive_up_to
+        grown = 0 < self.full_size and size >= 2 * self.full_size
+        everything = grown and size <= self.services.settings.relink_all_up_to
         if not everything and snapshot.linked.all():
             return RelinkReport(0, 0)
         report = relink(self.services, everything=everything, batch=50, stop=stop)

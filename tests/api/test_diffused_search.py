@@ -138,3 +138,38 @@ def test_the_api_links_new_shapes_by_itself(make_settings, live_service):
     engine.dispose()
     # each linked to the shapes stored when it was (all of them once the library grew by a quarter)
     assert all(links[i] is not None and 1 <= len(links[i][0]) <= RANKING.diffusion for i in ids)
+
+
+def test_the_linker_links_new_shapes_and_all_of_them_again_each_time_the_library_doubles(monkeypatch):
+    """`Linker.step`'s policy alone: which passes it asks `relink` for as a library grows."""
+    from types import SimpleNamespace
+
+    from app.services import links
+
+    calls = []
+    monkeypatch.setattr(links, "relink", lambda services, everything, batch, stop: calls.append(everything)
+                        or links.RelinkReport(0, 0))
+    state = SimpleNamespace(size=0, linked=np.zeros(0, dtype=bool))
+    services = SimpleNamespace(index=SimpleNamespace(snapshot=lambda: state),
+                               settings=SimpleNamespace(relink_all_up_to=8))
+    linker = links.Linker(services)
+
+    def grow(size, linked):
+        state.size, state.linked = size, np.arange(size) < linked
+        return linker.step()
+
+    grow(0, 0)
+    assert calls == []  # an empty library: nothing
+    grow(2, 0)
+    assert calls == [False] and linker.full_size == 2  # the first shapes: linked as new ones
+    grow(3, 2)
+    grow(3, 3)  # all linked, not doubled: nothing to do
+    assert calls == [False, False]
+    grow(4, 3)
+    assert calls == [False, False, True] and linker.full_size == 4  # doubled since 2: every shape again
+    grow(9, 4)
+    assert calls[-1] is False and linker.full_size == 4  # doubled, but above relink_all_up_to: the new ones only
+    restarted = links.Linker(services)  # an API started on a linked library takes it as the last full pass
+    state.size, state.linked = 9, np.ones(9, dtype=bool)
+    restarted.step()
+    assert restarted.full_size == 9 and calls[-1] is False and len(calls) == 4
