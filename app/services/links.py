@@ -78,6 +78,8 @@ def relink(
             wanted = wanted.where(Dictionary.links.is_(None))
         ids = list(session.scalars(wanted.order_by(Dictionary.shape_id)))
     services.index.refresh(force=True)
+    if progress is not None:
+        progress(0, len(ids))
     linked = skipped = 0
     for start in range(0, len(ids), batch):
         rows = {}
