@@ -1,7 +1,8 @@
 """From eq. 9 distances to a ranking: per-dictionary calibration against hubs, and a trimmed mean for partial queries.
 
-Neither is in the paper, which ranks by the raw mean reconstruction error. Both are measured by ``sparseshape
-evaluate`` (`sparseshape.evaluation`, docs/evaluation.md, issue 13), and both are off in `Ranking()`.
+None of this is in the paper, which ranks by the raw mean reconstruction error. All of it is measured by
+``sparseshape evaluate`` (`sparseshape.evaluation`, docs/evaluation.md, issue 13), and all of it is off in
+`Ranking()`.
 
 Calibration. Some dictionaries reconstruct almost any descriptor well (a *hub*: on watertight07 one hand was the
 nearest neighbour of 29 shapes). Scoring every dictionary once against a calibration sample of descriptor sets gives
@@ -19,10 +20,11 @@ the candidate's dictionary reconstructs best: a partial match, "the query is a p
 
 Diffusion. A library whose classes are clusters lets a query reach the shapes near its nearest ones: its
 ranking re-ranked by a walk over the library's neighbour graph (`diffused`, `library_graph`), a transductive
-lever of the retrieval literature. It needs each library shape's neighbours, which the service does not store, so
-it is an evaluation option only (docs/evaluation.md, "Diffusion over the library's neighbour graph"). So is the
+lever of the retrieval literature. The `robust` preset walks complete queries (docs/method.md §8): the service
+stores each shape's `neighbour_links` (`app.services.links`) and the evaluation builds the same graph. The
 mutual proximity of a complete query's distances (`mutual_proximity`), which needs each candidate's column of the
-library's own ranking.
+library's own ranking, and the smoothing of a partial query's scores over the graph (`smoothed`) are evaluation
+options only (docs/evaluation.md, "Stop 37").
 
 Each applies to queries with a boundary (partial) or without (complete) as `Ranking.scope` / by definition says;
 which descriptors or distances a caller passes decides nothing else.
@@ -522,7 +524,9 @@ def smoothed(
 # descriptors (`sparseshape.covariance`), a quarter each: issue 13 item 7, docs/method.md "Complete queries: fused
 # with global descriptors" (the covariance since stop 32: pooled complete FT +0.017 [+0.011, +0.024]); partial
 # queries with the covariance alone, a quarter, to the nearer of a candidate's own and its partial version's
-# (stop 32: pooled partial Top-3 +0.8 [+0.1, +1.6], Top-1 +1.9, on seed 0; see docs/evaluation.md).
+# (stop 32: pooled partial Top-3 +0.8 [+0.1, +1.6], Top-1 +1.9, on seed 0; see docs/evaluation.md). Complete
+# queries are then walked over the library's neighbour links (diffusion=5, stop 37: pooled complete FT +0.035
+# [+0.026, +0.043] and +0.037 on a second draw of the versions; docs/method.md §8).
 # robust's rows are put on a common scale by median and MAD (docs/method.md §7, docs/evaluation.md "How the fused
 # rows are scaled"): complete FT +0.004 to +0.005 pooled on three draws of the library's versions
 PRESET_RANKINGS: dict[str, Ranking] = {
