@@ -138,6 +138,7 @@ class Ranking:
     diffusion_alpha: float = 0.5
     diffusion_blend: float = 0.5
     partial_smoothing: float = 0.0
+    diffusion_normalisation: str = "walk"
 
     def __post_init__(self) -> None:
         if self.fusion_scale not in FUSION_SCALES:
@@ -186,6 +187,9 @@ class Ranking:
             raise ValueError(f"diffusion_alpha must be in [0, 1); got {self.diffusion_alpha}")
         if not 0 <= self.diffusion_blend <= 1:
             raise ValueError(f"diffusion_blend must be in [0, 1]; got {self.diffusion_blend}")
+        if self.diffusion_normalisation not in ("walk", "symmetric"):
+            raise ValueError("diffusion_normalisation must be 'walk' or 'symmetric'; got "
+                             f"{self.diffusion_normalisation!r}")
         if not 0 <= self.partial_smoothing < 1:
             raise ValueError(f"partial_smoothing must be in [0, 1); got {self.partial_smoothing}")
 
@@ -448,6 +452,7 @@ def diffused(
     exclude: int | None = None,
     steps: int = 30,
     unlinked: np.ndarray | None = None,
+    normalisation: str = "walk",
 ) -> np.ndarray:
     """A query's ranking re-ranked by diffusion over the library's neighbour graph (`library_graph`, dense or
     sparse; ``exclude`` and the candidates without a finite distance are taken out of it): the
@@ -459,7 +464,9 @@ def diffused(
     the walk never reached, by distance) plus ``blend`` times the rank by distance; ``exclude`` (the query's
     source) and candidates without a finite distance keep theirs (+inf ranks after every other). ``unlinked``: a
     boolean mask of candidates whose own links are not known yet (a service's shape stored since its last
-    relink): the walk cannot rank them fairly, so each is ranked by its rank by distance alone."""
+    relink): the walk cannot rank them fairly, so each is ranked by its rank by distance alone. ``normalisation``:
+    ``"walk"``, the graph's rows normalised (a random walk); ``"symmetric"``, ``D^-1/2 W D^-1/2`` (Zhou et al.
+    2004's own form)."""
     distances = np.asarray(distances, dtype=np.float64)
     n = distances.shape[0]
     usable = np.isfinite(distances)
@@ -476,8 +483,12 @@ def diffused(
     keep = sparse.diags(usable.astype(np.float64))
     walk = keep @ sparse.csr_matrix(graph) @ keep  # the source and unscored candidates are not in the walk
     degree = np.asarray(walk.sum(axis=1)).ravel()
-    inverse = np.divide(1.0, degree, out=np.zeros_like(degree), where=degree > 0)
-    walk_t = (sparse.diags(inverse) @ walk).T.tocsr()  # row-stochastic, transposed: mass moves along rows
+    if normalisation == "symmetric":  # Zhou et al.'s D^-1/2 W D^-1/2: a hub's many links weigh less
+        root = np.divide(1.0, np.sqrt(degree), out=np.zeros_like(degree), where=degree > 0)
+        walk_t = (sparse.diags(root) @ walk @ sparse.diags(root)).tocsr()
+    else:
+        inverse = np.divide(1.0, degree, out=np.zeros_like(degree), where=degree > 0)
+        walk_t = (sparse.diags(inverse) @ walk).T.tocsr()  # row-stochastic, transposed: mass moves along rows
     mass = start.copy()
     for _ in range(steps):
         mass = alpha * (walk_t @ mass) + (1 - alpha) * start

@@ -646,7 +646,7 @@ def _diffused(ranking: Ranking, distances: np.ndarray, graph: sparse.csr_matrix,
     ``source`` masked out of the walk: the graph a service holds, whose stored shapes' links were chosen with the
     source among them (as the fused rows are scaled with it, `bench.service_parity`)."""
     return diffused(distances, graph, ranking.diffusion, ranking.diffusion_alpha, ranking.diffusion_blend,
-                    exclude=source)
+                    exclude=source, normalisation=ranking.diffusion_normalisation)
 
 
 # A query's distances (S,) and the database index of its source -> its calibrated distances

@@ -264,6 +264,16 @@ def test_smoothing_moves_up_the_candidate_whose_classmates_are_near_too():
         Ranking(partial_smoothing=1.0)
 
 
+def test_the_symmetric_normalisation_walks_the_same_clusters():
+    library = _two_classes()
+    query = np.array([1.0, 1.1, 3.0, 3.1, 2.0, 8.0, 8.0, 8.0])
+    graph = library_graph(library, k=3)
+    walked = diffused(query, graph, k=2, blend=0.0, normalisation="symmetric")
+    assert np.argsort(walked)[:4].tolist() == [0, 1, 2, 3]
+    with pytest.raises(ValueError, match="diffusion_normalisation"):
+        Ranking(diffusion_normalisation="other")
+
+
 def test_diffusion_is_validated():
     with pytest.raises(ValueError, match="diffusion must"):
         Ranking(diffusion=-1)
