@@ -238,6 +238,17 @@ class LiveService:
     def upload(self, data: bytes, filename: str = "mesh.off", **form: str) -> httpx.Response:
         return self.client.post("/v1/shapes", files={"file": (filename, data)}, data=form)
 
+    def upload_classes(self, variants: tuple[int, ...], timeout: float = 240.0) -> list[int]:
+        """Each of SHAPE_CLASSES in each of ``variants``, labelled by class; waits until all are ready."""
+        ids = []
+        for kind in SHAPE_CLASSES:
+            for variant in variants:
+                response = self.upload(mesh_bytes(kind, variant), f"{kind}{variant}.off", label=kind)
+                assert response.status_code == 202, response.text
+                ids.append(response.json()["id"])
+        self.wait_status(ids, "ready", timeout=timeout)
+        return ids
+
     def search(
         self, data: bytes, filename: str = "query.off", params: dict | None = None, **form: Any
     ) -> httpx.Response:

@@ -18,7 +18,7 @@ from sparseshape.covariance import covariance_distances, log_covariance
 from sparseshape.distribution import d2_distances, d2_histogram
 from sparseshape.ranking import PRESET_RANKINGS, affinity_levels, diffused, fuse, links_graph
 from tests.api.test_fused_search import _stored
-from tests.conftest import SHAPE_CLASSES, mesh_bytes
+from tests.conftest import mesh_bytes
 from tests.reliability.test_backup import cli
 
 RANKING = PRESET_RANKINGS["robust"]
@@ -45,13 +45,7 @@ def _search(service, data: bytes, n: int) -> dict:  # type: ignore[no-untyped-de
 def test_relink_stores_each_shapes_nearest_and_complete_queries_walk_them(make_settings, live_service):
     settings = make_settings("sqlite")
     service = live_service(settings)
-    ids = []
-    for kind in SHAPE_CLASSES:
-        for variant in (0, 1, 2):
-            response = service.upload(mesh_bytes(kind, variant), f"{kind}{variant}.off", label=kind)
-            assert response.status_code == 202, response.text
-            ids.append(response.json()["id"])
-    service.wait_status(ids, "ready", timeout=240)
+    ids = service.upload_classes((0, 1, 2))
     n, k = len(ids), RANKING.diffusion
     assert k == 5
 
@@ -120,13 +114,7 @@ def test_the_api_links_new_shapes_by_itself(make_settings, live_service):
     """SPARSESHAPE_RELINK_INTERVAL_S (on by default, off in the other tests): no relink to run."""
     settings = make_settings("sqlite", relink_interval_s=0.3)
     service = live_service(settings)
-    ids = []
-    for kind in SHAPE_CLASSES:
-        for variant in (0, 1):
-            response = service.upload(mesh_bytes(kind, variant), f"{kind}{variant}.off", label=kind)
-            assert response.status_code == 202, response.text
-            ids.append(response.json()["id"])
-    service.wait_status(ids, "ready", timeout=180)
+    ids = service.upload_classes((0, 1))
     query = mesh_bytes("capsule", 3)
     deadline = time.monotonic() + 30
     while (body := _search(service, query, len(ids)))["ranking_reason"] is not None or len(body["matches"]) < 6:
