@@ -61,8 +61,9 @@ def relink(
     stop: threading.Event | None = None,
 ) -> RelinkReport:
     """Link every ready shape of this params version that has no links (``everything``: every one), ``batch``
-    shapes a transaction. The index is read once, before the first shape: its lists are made against one
-    library, as the evaluation's graph is. Each written row bumps its shape's ``updated_at``, so the API's index
+    shapes a transaction. The index is brought up to date first, so that the lists are made against the library
+    as it is now, as the evaluation's graph is (a shape that becomes ready meanwhile joins the later lists). Each
+    written row bumps its shape's ``updated_at``, so the API's index
     reads the links at its next poll. ``progress(done, total)`` after each batch; ``stop`` set: the rest is left
     for the next call."""
     k = PRESET_RANKINGS[services.params.preset].diffusion
