@@ -1,6 +1,6 @@
 """Complete queries under the robust preset are re-ranked by a walk over the library's neighbour links, which
 `sparseshape relink` stores: each shape's nearest others under its own /similar ranking. Through real HTTP (a live
-uvicorn and a worker) and the real CLI, on SQLite.
+uvicorn and a worker) and the real CLI, on SQLite and PostgreSQL.
 
 The expected order is recomputed here from what the service stored and reported: the fused order of each shape's
 /similar before the relink (its links must be that order's first shapes), and the upload's fused scores from the
@@ -42,8 +42,8 @@ def _search(service, data: bytes, n: int) -> dict:  # type: ignore[no-untyped-de
     return response.json()
 
 
-def test_relink_stores_each_shapes_nearest_and_complete_queries_walk_them(make_settings, live_service):
-    settings = make_settings("sqlite")
+def test_relink_stores_each_shapes_nearest_and_complete_queries_walk_them(backend, make_settings, live_service):
+    settings = make_settings(backend)
     service = live_service(settings)
     ids = service.upload_classes((0, 1, 2))
     n, k = len(ids), RANKING.diffusion
