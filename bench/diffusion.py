@@ -18,7 +18,7 @@ import time
 import numpy as np
 
 from app.services.search import _diffused_scores
-from app.store.index import N_LINKS, IndexSnapshot, no_links
+from app.store.index import N_LINKS, IndexSnapshot
 from sparseshape.ranking import PRESET_RANKINGS
 
 
@@ -27,9 +27,8 @@ def synthetic_candidates(size: int, seed: int = 0) -> IndexSnapshot:
     ids = np.arange(1, size + 1, dtype=np.int64)
     link_ids = rng.integers(1, size + 1, (size, N_LINKS)).astype(np.int32)
     affinities = np.sort(rng.integers(94, 256, (size, N_LINKS)), axis=1)[:, ::-1].astype(np.uint8)
-    empty = np.zeros((size, 0))
-    snapshot = IndexSnapshot(ids, empty, empty, empty, empty, empty, empty, empty, empty, empty, *no_links(size))
-    return IndexSnapshot(*snapshot.columns()[:-3], link_ids, affinities, np.ones(size, dtype=bool))
+    unused = np.zeros((size, 0))  # the walk reads only the ids and the links
+    return IndexSnapshot(ids, *[unused] * 9, link_ids, affinities, np.ones(size, dtype=bool))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -410,13 +410,20 @@ def neighbour_links(library: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray
     itself = np.zeros(n, dtype=bool)
     for t in range(n):
         itself[t] = True
-        row = neighbour_affinities(np.asarray(library[t], dtype=np.float64), k, itself)
+        linked, weights = strongest_links(np.asarray(library[t], dtype=np.float64), k, itself)
         itself[t] = False
-        linked = np.flatnonzero(row)
-        linked = linked[np.argsort(-row[linked], kind="stable")]
         neighbours[t, : linked.size] = linked
-        affinities[t, : linked.size] = row[linked]
+        affinities[t, : linked.size] = weights
     return neighbours, affinities
+
+
+def strongest_links(distances: np.ndarray, k: int, exclude: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """A row's `neighbour_affinities` as a list: the positions of its (up to) ``k`` nearest candidates, strongest
+    first, and their affinities; what one shape's links are (`neighbour_links`, `app.services.links`)."""
+    row = neighbour_affinities(distances, k, exclude)
+    linked = np.flatnonzero(row)
+    linked = linked[np.argsort(-row[linked], kind="stable")]
+    return linked, row[linked]
 
 
 def links_graph(neighbours: np.ndarray, affinities: np.ndarray) -> sparse.csr_matrix:

@@ -22,7 +22,7 @@ from app.services.container import Services
 from app.services.search import _ranking_scores, stored_query
 from app.store.db import transaction
 from app.store.models import Dictionary, Shape, ShapeStatus, utcnow
-from sparseshape.ranking import PRESET_RANKINGS, neighbour_affinities
+from sparseshape.ranking import PRESET_RANKINGS, strongest_links
 
 
 @dataclass(frozen=True)
@@ -41,10 +41,8 @@ def shape_links(services: Services, shape_id: int, k: int) -> tuple[np.ndarray, 
     scores, _, _ = _ranking_scores(services, candidates, distances, positions, query.info, query.own, diffuse=False)
     row = np.full(candidates.size, np.inf)
     row[positions] = scores[positions]
-    affinities = neighbour_affinities(row, k)
-    linked = np.flatnonzero(affinities)
-    linked = linked[np.argsort(-affinities[linked], kind="stable")]
-    return candidates.ids[linked].astype(np.int64), affinities[linked].astype(np.float32)
+    linked, affinities = strongest_links(row, k)
+    return candidates.ids[linked].astype(np.int64), affinities.astype(np.float32)
 
 
 def links_blob(ids: np.ndarray, affinities: np.ndarray) -> bytes:

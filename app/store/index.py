@@ -50,9 +50,8 @@ class IndexSnapshot:
     version_d2: np.ndarray
     # (S, N_LINKS) int32 and uint8: each shape's nearest others under the complete ranking (shape ids, -1 where
     # none) and their affinities in 255ths (`sparseshape.ranking.neighbour_links`, `affinity_levels`; stored by
-    # `sparseshape relink`), which a
-    # diffusing ranking walks; and (S,) bool, whether a shape's links are known (False: not relinked since it was
-    # stored; `no_links`).
+    # `app.services.links`), which a diffusing ranking walks; and (S,) bool, whether a shape's links are known
+    # (False: not linked since it was stored; `no_links`).
     link_ids: np.ndarray
     link_affinities: np.ndarray
     linked: np.ndarray
@@ -277,9 +276,9 @@ def _histograms(rows: Sequence[Any], column: str) -> np.ndarray:
 
 def _links(rows: Sequence[Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(len(rows), N_LINKS) int32 shape ids (-1 where none) and uint8 affinities (`affinity_levels`) from each
-    row's ``links`` blob
-    (`app.services.links`: k int64 ids, then k float32 affinities, strongest first), and (len(rows),) bool:
-    whether the row has links at all (NULL: never relinked). Ids beyond int32 are dropped: they cannot be held."""
+    row's ``links`` blob (`app.services.links`: k int64 ids, then k float32 affinities, strongest first), and
+    (len(rows),) bool: whether the row has links at all (NULL: never linked). Ids beyond int32 are dropped: they
+    cannot be held."""
     ids, affinities, linked = no_links(len(rows))
     for i, r in enumerate(rows):
         blob = r.links

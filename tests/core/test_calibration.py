@@ -270,6 +270,11 @@ def test_the_symmetric_normalisation_walks_the_same_clusters():
     graph = library_graph(library, k=3)
     walked = diffused(query, graph, k=2, blend=0.0, normalisation="symmetric")
     assert np.argsort(walked)[:4].tolist() == [0, 1, 2, 3]
+    rng = np.random.default_rng(0)  # a graph with uneven degrees: the two normalisations move mass differently
+    library, query = rng.random((30, 30)), rng.random(30)
+    graph = library_graph(library, 5)
+    assert (diffused(query, graph, k=5, blend=0.0, normalisation="symmetric")
+            != diffused(query, graph, k=5, blend=0.0)).any()
     with pytest.raises(ValueError, match="diffusion_normalisation"):
         Ranking(diffusion_normalisation="other")
 
