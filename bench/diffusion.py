@@ -28,7 +28,7 @@ def synthetic_candidates(size: int, seed: int = 0) -> IndexSnapshot:
     link_ids = rng.integers(1, size + 1, (size, N_LINKS)).astype(np.int32)
     affinities = np.sort(rng.integers(94, 256, (size, N_LINKS)), axis=1)[:, ::-1].astype(np.uint8)
     unused = np.zeros((size, 0))  # the walk reads only the ids and the links
-    return IndexSnapshot(ids, *[unused] * 9, link_ids, affinities, np.ones(size, dtype=bool))
+    return IndexSnapshot(ids, *[unused] * 10, link_ids, affinities, np.ones(size, dtype=bool))
 
 
 def main(argv: list[str] | None = None) -> int:

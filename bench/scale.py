@@ -112,22 +112,22 @@ def index_bytes(dictionaries: np.ndarray, row_labels: list[str]) -> dict:
     S = dictionaries.shape[0]
     ids = np.arange(1, S + 1, dtype=np.int64)
     labels = _objects(_shared([(label + " ")[:-1] for label in row_labels]))  # a new str per row read
-    bof = np.full((S, N_WORDS), np.nan, dtype=np.float16)
+    bof = np.zeros((S, N_WORDS), dtype=np.uint8)  # levels (sparseshape.levels), the shape's own and its version's
     dna = np.full((S, N_SHAPE_DNA), np.nan, dtype=np.float16)
     covariance = np.full((S, covariance_length(dictionaries.shape[1])), np.nan, dtype=np.float16)
     d2 = np.zeros((S, N_BINS), dtype=np.uint8)
     link_ids = np.zeros((S, N_LINKS), dtype=np.int32)  # every shape linked: the walk's columns at their size
     link_affinities = np.zeros((S, N_LINKS), dtype=np.uint8)
-    snapshot = IndexSnapshot(ids, dictionaries, labels, np.zeros(S, dtype=bool), bof, dna, covariance, covariance, d2,
-                             d2, link_ids, link_affinities, np.ones(S, dtype=bool))
+    snapshot = IndexSnapshot(ids, dictionaries, labels, np.zeros(S, dtype=bool), bof, bof, dna, covariance,
+                             covariance, d2, d2, link_ids, link_affinities, np.ones(S, dtype=bool))
 
     def strings(column: np.ndarray) -> int:
         distinct = {id(v): v for v in column.tolist() if v is not None}
         return column.nbytes + sum(-(-sys.getsizeof(v) // 8) * 8 for v in distinct.values())
 
     parts = {name: int(getattr(snapshot, name).nbytes)
-             for name in ("ids", "dictionaries", "thumbnails", "bof", "shape_dna", "covariance", "version_covariance",
-                          "d2", "version_d2", "link_ids", "link_affinities", "linked")}
+             for name in ("ids", "dictionaries", "thumbnails", "bof", "version_bof", "shape_dna", "covariance",
+                          "version_covariance", "d2", "version_d2", "link_ids", "link_affinities", "linked")}
     parts["labels"] = strings(snapshot.labels)
     return {"index_bytes": sum(parts.values()), "index_bytes_by_column": parts}
 

@@ -203,6 +203,23 @@ def l1_distances(query: np.ndarray, database: np.ndarray) -> np.ndarray:
     return np.abs(db - q[None, :]).sum(axis=1)
 
 
+def partial_l1_distances(query: np.ndarray, own: np.ndarray, versions: np.ndarray) -> np.ndarray:
+    """`l1_distances` of a *partial* query's histogram (of its capped surface, `ShapeDescription.capped_features`)
+    to the nearer of each candidate's own histogram and its partial version's (``versions``: of the version its
+    dictionary also learned from, `Params.augment`; a NaN row where it has none, which leaves its own)."""
+    return _nearer(l1_distances(query, own), l1_distances(query, versions))
+
+
+def partial_shape_dna_distances(query: np.ndarray, own: np.ndarray, versions: np.ndarray) -> np.ndarray:
+    """`shape_dna_distances` of a partial query's Shape-DNA to the nearer of each candidate's own and its partial
+    version's, as `partial_l1_distances`: shape (n,)."""
+    return _nearer(shape_dna_distances(query, own)[0], shape_dna_distances(query, versions)[0])
+
+
+def _nearer(own: np.ndarray, versions: np.ndarray) -> np.ndarray:
+    return np.where(np.isnan(versions), own, np.fmin(own, versions))
+
+
 def load_vocabulary(path: str | Path | None = None) -> Vocabulary:
     """The shipped vocabulary (package data ``sparseshape/data/hks_vocabulary.npz``), or the one at ``path``."""
     if path is None:

@@ -323,6 +323,14 @@ class ShapeDescription:
         complete query is fused with), from this description's own eigen solve: given where that solve was of
         the piece as it is (no caps added, no bridges), so that the service needs no second solve; else None
         (`sparseshape.bof.global_descriptors` solves it).
+    capped_features : GlobalFeatures or None
+        The same descriptors of the surface this description's solve was of where holes were capped first (a
+        partial query's, or a partial version's: the capped, or joined and capped, largest piece), read at the
+        mesh's own vertices only; None where nothing was capped. What a partial query is compared with its
+        candidates' partial versions by (`sparseshape.bof.partial_l1_distances`).
+    version_features : GlobalFeatures or None
+        ``capped_features`` of the first partial version (`Params.augment`; None without it, and from
+        `describe_query`).
     """
 
     descriptors: np.ndarray
@@ -342,6 +350,8 @@ class ShapeDescription:
     version_descriptors: np.ndarray | None = None
     version_meshes: tuple[Mesh, ...] = ()
     global_features: GlobalFeatures | None = None
+    capped_features: GlobalFeatures | None = None
+    version_features: GlobalFeatures | None = None
 
     @property
     def n_descriptors(self) -> int:
@@ -379,12 +389,12 @@ def describe(mesh: Mesh, params: Params | None = None) -> ShapeDescription:
     params = params or Params()
     query = describe_query(mesh, params)
     timings = dict(query.timings)
-    training, versions = query.descriptors, None
+    training, versions, version_features = query.descriptors, None, None
     version_meshes: tuple[Mesh, ...] = ()
     if params.augment is not None:
         started = time.perf_counter()
         version_meshes = tuple(partial_versions(mesh, params))
-        versions = _version_rows(version_meshes, params)
+        versions, version_features = _version_rows(version_meshes, params)
         training = training_descriptors(training, versions, params)
         timings["versions"] = time.perf_counter() - started
     started = time.perf_counter()
@@ -398,6 +408,7 @@ def describe(mesh: Mesh, params: Params | None = None) -> ShapeDescription:
         timings=timings,
         version_descriptors=versions,
         version_meshes=version_meshes,
+        version_features=version_features,
     )
 
 
@@ -438,17 +449,26 @@ def version_descriptors(mesh: Mesh, params: Params, draw: int = 0) -> np.ndarray
     """The descriptors of `partial_versions` (``draw`` as there), each described as a query is
     (`describe_query`), stacked ``(n, params.descriptor_size)`` float32; a version whose description fails adds
     none."""
+    return version_description(mesh, params, draw)[0]
+
+
+def version_description(mesh: Mesh, params: Params, draw: int = 0) -> tuple[np.ndarray, GlobalFeatures | None]:
+    """`version_descriptors`, and the first version's `ShapeDescription.capped_features` (None where it has none)."""
     return _version_rows(partial_versions(mesh, params, draw), params)
 
 
-def _version_rows(versions: Sequence[Mesh], params: Params) -> np.ndarray:
+def _version_rows(versions: Sequence[Mesh], params: Params) -> tuple[np.ndarray, GlobalFeatures | None]:
     stacked = [np.zeros((0, params.descriptor_size), dtype=np.float32)]
-    for version in versions:
+    first: GlobalFeatures | None = None
+    for index, version in enumerate(versions):
         try:
-            stacked.append(describe_query(version, params).descriptors)
+            described = describe_query(version, params)
         except ShapeError:
             continue
-    return np.vstack(stacked)
+        stacked.append(described.descriptors)
+        if index == 0:
+            first = described.capped_features
+    return np.vstack(stacked), first
 
 
 def training_descriptors(own: np.ndarray, versions: np.ndarray, params: Params) -> np.ndarray:
@@ -547,7 +567,7 @@ def _describe_connected(mesh: Mesh, params: Params, max_descriptors: int | None)
     )
     return _query_description(
         mesh, params, spectral.descriptors[kept_vertices], kept_vertices, spectral.eigenvalues,
-        int(spectral.excluded.sum()), timings, (piece,), spectral.global_features,
+        int(spectral.excluded.sum()), timings, (piece,), spectral.global_features, spectral.capped_features,
     )
 
 
@@ -560,6 +580,7 @@ def _describe_pieces(
     timings: dict[str, float] = {}
     excluded = 0
     largest: GlobalFeatures | None = None
+    largest_capped: GlobalFeatures | None = None
     for rank, piece in enumerate(pieces):
         reason = unused_reason(
             piece, rank, min_share=params.min_piece_share, n_eigenpairs=params.n_eigenpairs,
@@ -581,7 +602,7 @@ def _describe_pieces(
         for stage, seconds in spectral.timings.items():
             timings[stage] = timings.get(stage, 0.0) + seconds
         if rank == 0:
-            largest = spectral.global_features
+            largest, largest_capped = spectral.global_features, spectral.capped_features
         blocks.append(spectral.descriptors[spectral.kept_vertices])
         kept.append(piece.vertex_index[spectral.kept_vertices])
         excluded += int(spectral.excluded.sum())
@@ -603,7 +624,8 @@ def _describe_pieces(
     timings["pieces"] = split_s
     eigenvalues = infos[0].eigenvalues if infos[0].eigenvalues is not None else np.zeros(0)
     return _query_description(
-        mesh, params, descriptors, kept_vertices, eigenvalues, excluded, timings, tuple(infos), largest
+        mesh, params, descriptors, kept_vertices, eigenvalues, excluded, timings, tuple(infos), largest,
+        largest_capped,
     )
 
 
@@ -650,7 +672,7 @@ def _describe_bridged(
     )
     return _query_description(
         mesh, params, spectral.descriptors[rows], vertex_index[rows], spectral.eigenvalues, int(excluded.sum()),
-        spectral.timings, infos,
+        spectral.timings, infos, capped_features=spectral.capped_features,
     )
 
 
@@ -658,6 +680,7 @@ def _query_description(
     mesh: Mesh, params: Params, descriptors: np.ndarray, kept_vertices: np.ndarray, eigenvalues: np.ndarray,
     boundary_excluded: int, timings: dict[str, float], pieces: tuple[PieceInfo, ...],
     global_features: GlobalFeatures | None = None,
+    capped_features: GlobalFeatures | None = None,
 ) -> ShapeDescription:
     """`describe_query`'s result, however the mesh's pieces were described: rows as float32, no dictionary."""
     return ShapeDescription(
@@ -675,6 +698,7 @@ def _query_description(
         timings=timings,
         pieces=pieces,
         global_features=global_features,
+        capped_features=capped_features,
     )
 
 
@@ -694,6 +718,7 @@ class _Spectral:
     eigenvalues: np.ndarray
     timings: dict[str, float]
     global_features: GlobalFeatures | None = None
+    capped_features: GlobalFeatures | None = None
 
 
 def _require_vertices(mesh: Mesh) -> None:
@@ -724,7 +749,8 @@ def _joint_spectral_descriptors(
 ) -> _Spectral:
     """Descriptors of the first ``n_rows`` vertices of a mesh (the rest are bridges' and never rows), with the
     mesh's open loops capped first; ``excluded`` marks the rows near the boundary. With ``globals_too`` (a mesh
-    of one piece, no bridges), a mesh solved as it is (nothing capped) also gets its `GlobalFeatures`."""
+    of one piece, no bridges), a mesh solved as it is (nothing capped) also gets its `GlobalFeatures`; a mesh
+    whose loops were capped always gets those of the capped surface at its first ``n_rows`` vertices."""
     timings = dict(timings or {})
     caps_added = bool(params.cap_holes and boundary_vertex_mask(faces, len(vertices)).any())
     if caps_added:
@@ -739,14 +765,18 @@ def _joint_spectral_descriptors(
     # the global descriptors' solve is the same problem (`sparseshape.bof.global_descriptors`, one eigenpair
     # more), so one solve serves both: the first n_eigenpairs of it are the I-HKS's
     with_globals = globals_too and not caps_added
-    k = max(params.n_eigenpairs, GLOBAL_EIGENPAIRS + 1) if with_globals else params.n_eigenpairs
+    k = max(params.n_eigenpairs, GLOBAL_EIGENPAIRS + 1) if with_globals or caps_added else params.n_eigenpairs
     started = time.perf_counter()
     eigenvalues, eigenvectors = eigenpairs(L, M, k=k)
     timings["eigenpairs"] = time.perf_counter() - started
-    global_features = None
-    if with_globals:
+    global_features = capped_features = None
+    if with_globals or caps_added:
         started = time.perf_counter()
-        global_features = _global_features_or_none(eigenvalues, eigenvectors, float(M.diagonal().sum()))
+        features = _global_features_or_none(eigenvalues, eigenvectors[:n_rows], float(M.diagonal().sum()))
+        if with_globals:
+            global_features = features
+        else:
+            capped_features = features
         timings["global"] = time.perf_counter() - started
         eigenvalues, eigenvectors = eigenvalues[: params.n_eigenpairs], eigenvectors[:, : params.n_eigenpairs]
 
@@ -755,7 +785,7 @@ def _joint_spectral_descriptors(
     all_descriptors = local_descriptors(eigenvalues, eigenvectors[:n_rows], params)
     kept_vertices = np.flatnonzero(~excluded)
     timings["descriptors"] = time.perf_counter() - started
-    return _Spectral(all_descriptors, excluded, kept_vertices, eigenvalues, timings, global_features)
+    return _Spectral(all_descriptors, excluded, kept_vertices, eigenvalues, timings, global_features, capped_features)
 
 
 def _global_features_or_none(values: np.ndarray, vectors: np.ndarray, area: float) -> GlobalFeatures | None:

@@ -75,6 +75,13 @@ class Ranking:
         With ``scope="complete"``: a query with a boundary is fused with the D2 distance too, at this weight, to
         the nearer of the candidate's own D2 distribution and its partial version's
         (`sparseshape.distribution.partial_d2_distances`).
+    partial_bof_fusion : float in [0, 1 - partial_covariance_fusion - partial_d2_fusion]
+        With ``scope="complete"``: a query with a boundary is fused with the L1 distance between HKS
+        bag-of-features histograms too, at this weight: the histogram of the query's capped surface
+        (`ShapeDescription.capped_features`) to the nearer of the candidate's own and its partial version's
+        (`sparseshape.bof.partial_l1_distances`).
+    partial_dna_fusion : float in [0, 1 - the three partial weights above]
+        The same for Shape-DNA (`sparseshape.bof.partial_shape_dna_distances`).
     fusion_scale : {"std", "robust", "rank"}
         How each row is put on a common scale before the fusion (`standardised`): minus its mean over its
         standard deviation; minus its median over its scaled median absolute deviation; or how many candidates
@@ -131,6 +138,8 @@ class Ranking:
     covariance_fusion: float = 0.0
     partial_covariance_fusion: float = 0.0
     partial_d2_fusion: float = 0.0
+    partial_bof_fusion: float = 0.0
+    partial_dna_fusion: float = 0.0
     d2_fusion: float = 0.0
     mutual_proximity: bool = False
     diffusion: int = 0
@@ -169,9 +178,13 @@ class Ranking:
             raise ValueError(
                 f"partial_d2_fusion must be in [0, 1 - partial_covariance_fusion]; got {self.partial_d2_fusion}"
             )
-        if (self.partial_covariance_fusion > 0 or self.partial_d2_fusion > 0) and self.scope == "all":
-            raise ValueError("partial_covariance_fusion and partial_d2_fusion are for scope 'complete' (scope 'all' "
-                             "fuses partial queries "
+        partial_weights = (self.partial_covariance_fusion, self.partial_d2_fusion, self.partial_bof_fusion,
+                           self.partial_dna_fusion)
+        if min(partial_weights) < 0 or sum(partial_weights) > 1 + 1e-12:
+            raise ValueError("partial_bof_fusion and partial_dna_fusion must be >= 0 and the four partial weights "
+                             f"sum to at most 1; got {partial_weights}")
+        if sum(partial_weights) > 0 and self.scope == "all":
+            raise ValueError("the partial fusion weights are for scope 'complete' (scope 'all' fuses partial queries "
                              "as complete ones)")
         if self.sample_shapes < 0:
             raise ValueError(f"sample_shapes must be >= 0 (0: every library shape); got {self.sample_shapes}")
@@ -200,7 +213,9 @@ class Ranking:
     def fuses(self, has_boundary: bool) -> bool:
         """Whether a query with (or without) a boundary is ranked by a fusion with the global descriptor."""
         fused = self.fusion > 0 or self.dna_fusion > 0 or self.covariance_fusion > 0 or self.d2_fusion > 0
-        if has_boundary and (self.partial_covariance_fusion > 0 or self.partial_d2_fusion > 0):
+        partial = (self.partial_covariance_fusion, self.partial_d2_fusion, self.partial_bof_fusion,
+                   self.partial_dna_fusion)
+        if has_boundary and max(partial) > 0:
             return True
         return fused and (self.scope == "all" or not has_boundary)
 
@@ -550,8 +565,8 @@ def smoothed(
 PRESET_RANKINGS: dict[str, Ranking] = {
     "paper": Ranking(),
     "robust": Ranking(fusion=1 / 5, dna_fusion=1 / 5, covariance_fusion=1 / 5, d2_fusion=1 / 5,
-                      partial_covariance_fusion=1 / 4, partial_d2_fusion=1 / 4, fusion_scale="robust",
-                      diffusion=5),
+                      partial_covariance_fusion=1 / 4, partial_d2_fusion=1 / 4, partial_bof_fusion=1 / 8,
+                      fusion_scale="robust", diffusion=5),
 }
 
 

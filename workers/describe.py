@@ -74,7 +74,7 @@ def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
             shape_dna=None if global_features is None else global_features.shape_dna,
             covariance=None if global_features is None else log_covariance_or_none(description.descriptors),
             version_covariance=None if global_features is None else version_covariance(description),
-            d2=d2, version_d2=d2_of_version,
+            d2=d2, version_d2=d2_of_version, version_bof=version_bof(description, params),
         )
 
     try:
@@ -139,6 +139,19 @@ def version_d2(mesh: Mesh, params: Params, description: ShapeDescription | None 
     versions = list(cut) if cut else partial_versions(mesh, params)
     histogram = d2_or_none(versions[0].vertices, versions[0].faces) if versions else None
     return np.zeros(0, dtype=np.uint8) if histogram is None else histogram
+
+
+def version_bof(description: ShapeDescription, params: Params) -> np.ndarray | None:
+    """The bag-of-features of the shape's partial version's capped surface (`ShapeDescription.version_features`,
+    from the version's own solve in `describe`), which a partial query's is also compared with; an empty array for
+    a shape without one (as `version_covariance`); None when the preset's ranking does not fuse partial queries
+    with the bag-of-features."""
+    from sparseshape.ranking import PRESET_RANKINGS
+
+    if PRESET_RANKINGS[params.preset].partial_bof_fusion == 0:
+        return None
+    features = description.version_features
+    return np.zeros(0, dtype=np.float32) if features is None else features.histogram
 
 
 def version_covariance(description: ShapeDescription) -> np.ndarray | None:

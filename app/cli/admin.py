@@ -256,6 +256,8 @@ def reindex(
             missing = or_(missing, Dictionary.version_covariance.is_(None))
         if ranking.partial_d2_fusion > 0 and params.augment is not None:
             missing = or_(missing, Dictionary.version_d2.is_(None))
+        if ranking.partial_bof_fusion > 0 and params.augment is not None:
+            missing = or_(missing, Dictionary.version_bof.is_(None))
         no_global = select(Dictionary.shape_id).where(Dictionary.params_version == target, missing)
         stale = or_(stale, Shape.id.in_(no_global))  # open ones too: any stored shape is a candidate
     with transaction(writer) as session:

@@ -498,6 +498,7 @@ def describe_upload(data: bytes, fmt: str, params: Any, limits: Any = None) -> D
     from app.services.queries import DescribedQuery, QueryInfo
     from sparseshape import describe_query
     from sparseshape.covariance import log_covariance_or_none
+    from sparseshape.levels import as_stored
 
     started = time.perf_counter()
     keep = "pieces" if params is not None and params.uses_pieces else "largest"
@@ -508,6 +509,7 @@ def describe_upload(data: bytes, fmt: str, params: Any, limits: Any = None) -> D
     if budgeted.simplified:
         query.timings["simplify"] = simplify_s
     global_features = _query_global_features(mesh, query, params)
+    partial = bool(query.boundary_vertices_excluded)
     return DescribedQuery(
         descriptors=query.descriptors,
         kept_vertices=np.asarray(query.kept_vertices),
@@ -515,10 +517,11 @@ def describe_upload(data: bytes, fmt: str, params: Any, limits: Any = None) -> D
         faces=np.asarray(mesh.faces),
         info=QueryInfo.of_description(query, simplified_from_vertices=budgeted.simplified_from_vertices),
         describe_s=time.perf_counter() - started,
-        # rounded as the index holds the candidates' (float16), so that a stored shape's mesh uploaded as a query
-        # ranks as its /similar does
-        bof=None if global_features is None else global_features.histogram.astype(np.float16).astype(np.float32),
-        shape_dna=None if global_features is None else global_features.shape_dna.astype(np.float16).astype(np.float32),
+        # rounded as the index holds the candidates' (uint8 levels, float16), so that a stored shape's mesh
+        # uploaded as a query ranks as its /similar does
+        bof=None if global_features is None else as_stored(global_features.histogram),
+        shape_dna=None if global_features is None or partial
+        else global_features.shape_dna.astype(np.float16).astype(np.float32),
         covariance=log_covariance_or_none(query.descriptors) if _uses_covariance(params) else None,
         d2=_query_d2(mesh, query, params),
     )
@@ -569,13 +572,20 @@ def _query_d2(mesh: Any, query: Any, params: Any) -> Any:
 
 def _query_global_features(mesh: Any, query: Any, params: Any) -> Any:
     """The query's HKS bag-of-features and Shape-DNA when its preset fuses complete queries and it has no
-    boundary, else None: those of its description's own solve where there are (`ShapeDescription.global_features`),
-    else from a second solve (timed as ``query.timings["bof"]``; see `workers.describe.global_features_or_none`)."""
+    boundary: those of its description's own solve where there are (`ShapeDescription.global_features`), else
+    from a second solve (timed as ``query.timings["bof"]``; see `workers.describe.global_features_or_none`). With
+    a boundary, those of its capped surface (`ShapeDescription.capped_features`, from the same solve) when the
+    preset fuses partial queries with the bag-of-features. Else None."""
     from sparseshape import SpectrumError
     from sparseshape.bof import global_descriptors
     from sparseshape.ranking import PRESET_RANKINGS
 
-    if params is None or query.boundary_vertices_excluded or not PRESET_RANKINGS[params.preset].fuses(False):
+    if params is None:
+        return None
+    ranking = PRESET_RANKINGS[params.preset]
+    if query.boundary_vertices_excluded:
+        return query.capped_features if ranking.partial_bof_fusion > 0 else None
+    if not ranking.fuses(False):
         return None
     if query.global_features is not None:
         return query.global_features

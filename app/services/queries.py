@@ -148,9 +148,11 @@ class DescribedQuery:
     kept_vertices : ndarray of shape (n,), int64 -- the vertex of each descriptor (boundary and its ring excluded)
     vertices : ndarray of shape (V, 3), float64 -- the cleaned mesh, rounded to 6 decimals (what explain returns)
     faces : ndarray of shape (F, 3), integer
-    bof : ndarray of shape (64,), float32, or None -- the HKS bag-of-features of a query without boundary, when the
-    preset's ranking fuses (`sparseshape.bof`); None otherwise
-    shape_dna : ndarray of shape (30,), float32, or None -- its Shape-DNA, when ``bof`` is given
+    bof : ndarray of shape (64,), float64, or None -- the HKS bag-of-features of a query without boundary when the
+    preset's ranking fuses (`sparseshape.bof`), of a query with one's capped surface when it fuses partial queries
+    with it (``Ranking.partial_bof_fusion``); rounded as the index holds it (`sparseshape.levels.as_stored`);
+    None otherwise
+    shape_dna : ndarray of shape (30,), float32, or None -- a query without boundary's Shape-DNA, with ``bof``
     covariance : ndarray, float32, or None -- the log-covariance of its descriptors (`sparseshape.covariance`), when
     the preset's ranking fuses some query with it
     d2 : ndarray of shape (32,), uint8, or None -- the D2 histogram of the query (`sparseshape.distribution`), when

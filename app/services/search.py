@@ -23,9 +23,10 @@ from app.store.index import IndexSnapshot
 from app.store.models import Shape, ShapeStatus
 from app.store.repositories import ShapeRepository
 from sparseshape import similarity
-from sparseshape.bof import MIN_SHAPE_DNA_VERTICES, l1_distances, shape_dna_distances
+from sparseshape.bof import MIN_SHAPE_DNA_VERTICES, l1_distances, partial_l1_distances, shape_dna_distances
 from sparseshape.covariance import covariance_distances, partial_distances
 from sparseshape.distribution import d2_distances, partial_d2_distances
+from sparseshape.levels import level_histograms
 from sparseshape.ranking import PRESET_RANKINGS, Ranking, diffused, fuse, links_graph, without
 
 EXPIRED = "the query expired; search again"
@@ -175,7 +176,10 @@ def stored_query(
     at = snapshot.position(shape_id)  # its stored histogram, also when another label leaves it out
     own = QueryGlobals()
     if at is not None:  # the covariance and D2 for partial queries too
-        own = QueryGlobals(snapshot.bof[at] if complete else None, snapshot.shape_dna[at] if complete else None,
+        # a stored shape's histogram is of its surface as it is: none for its partial /similar (a partial
+        # query's is of its capped surface)
+        own = QueryGlobals(level_histograms(snapshot.bof[at]) if complete else None,
+                           snapshot.shape_dna[at] if complete else None,
                            snapshot.covariance[at], snapshot.d2[at])
     return StoredQuery(candidates, distances, score_s, info, own)
 
@@ -327,7 +331,7 @@ def _ranking_scores(
     ranking = PRESET_RANKINGS[services.params.preset]
     query_bof, query_dna, query_covariance, query_d2 = own.bof, own.shape_dna, own.covariance, own.d2
     if query.boundary_vertices_excluded != 0:
-        return _partial_scores(ranking, candidates, distances, positions, query_covariance, query_d2)
+        return _partial_scores(ranking, candidates, distances, positions, query_covariance, query_d2, query_bof)
     if ranking.fusion == 0:
         return distances, "raw", None
     if query_bof is None or not np.isfinite(query_bof).all():
@@ -342,7 +346,7 @@ def _ranking_scores(
     scored = positions[np.isfinite(distances[positions])]
     if scored.size == 0:
         return distances, "raw", None
-    histograms = candidates.bof[scored]
+    histograms = level_histograms(candidates.bof[scored])
     if not np.isfinite(histograms).all():
         return distances, "raw", "some candidates were stored without a bag-of-features: run `sparseshape reindex`"
     dnas = candidates.shape_dna[scored]
@@ -415,14 +419,16 @@ def _partial_scores(
     positions: np.ndarray,
     query_covariance: np.ndarray | None,
     query_d2: np.ndarray | None = None,
+    query_bof: np.ndarray | None = None,
 ) -> tuple[np.ndarray, str, str | None]:
-    """A query with a boundary: eq. 9 (``"raw"``), or under a ranking with ``partial_covariance_fusion`` and
-    ``partial_d2_fusion`` ``fuse(eq. 9, covariance distance, partial_covariance_fusion, also=[(D2 distance,
-    partial_d2_fusion)])``, each distance to the nearer of the candidate's own descriptor and its partial
-    version's (`sparseshape.covariance.partial_distances`, `sparseshape.distribution.partial_d2_distances`; its
-    own alone for a candidate stored before the version's existed, which the reason then says). Where the query or
-    some candidate has no covariance, or no D2, that row is left out (the other keeps its weight, eq. 9 the rest)
-    and the reason says so; without either, eq. 9 alone."""
+    """A query with a boundary: eq. 9 (``"raw"``), or under a ranking with ``partial_covariance_fusion``,
+    ``partial_d2_fusion`` and ``partial_bof_fusion`` ``fuse(eq. 9, covariance distance, partial_covariance_fusion,
+    also=[(D2 distance, partial_d2_fusion), (bag-of-features distance, partial_bof_fusion)])``, each distance to
+    the nearer of the candidate's own descriptor and its partial version's (`sparseshape.covariance.
+    partial_distances`, `sparseshape.distribution.partial_d2_distances`, `sparseshape.bof.partial_l1_distances`
+    with the histogram of the query's capped surface; its own alone for a candidate stored before the version's
+    existed, which the reason then says). Where the query or some candidate has no such descriptor, that row is
+    left out (the others keep their weights, eq. 9 the rest) and the reason says so; without any, eq. 9 alone."""
     if not ranking.fuses(has_boundary=True):
         return distances, "raw", "the query has a boundary (a partial query): eq. 9 alone"
     scored = positions[np.isfinite(distances[positions])]
@@ -439,6 +445,11 @@ def _partial_scores(
         row, note = _partial_d2_row(candidates, scored, query_d2)
         if row is not None:
             rows.append((row, ranking.partial_d2_fusion))
+        notes += [note] if note else []
+    if ranking.partial_bof_fusion > 0:
+        row, note = _partial_bof_row(candidates, scored, query_bof)
+        if row is not None:
+            rows.append((row, ranking.partial_bof_fusion))
         notes += [note] if note else []
     reason = "; ".join(notes) or None
     if not rows:
@@ -481,6 +492,24 @@ def _partial_d2_row(
         note = ("some candidates have no partial version's D2 distribution (stored before it existed, or too small "
                 "to cut): compared by their own; `sparseshape reindex` adds it to the former")
     return partial_d2_distances(query, own, versions), note
+
+
+def _partial_bof_row(
+    candidates: IndexSnapshot, scored: np.ndarray, query: np.ndarray | None
+) -> tuple[np.ndarray | None, str | None]:
+    """The partial query's bag-of-features distances to ``scored`` (or None) and what the reason should say."""
+    if query is None or not np.isfinite(query).all():
+        return None, ("no bag-of-features of the query's capped surface (a stored shape keeps that of its surface "
+                      "as it is)")
+    own = candidates.bof[scored]
+    if not own.any(axis=1).all():
+        return None, "some candidates were stored without a bag-of-features: run `sparseshape reindex`"
+    versions = candidates.version_bof[scored]
+    note = None
+    if not versions.any(axis=1).all():
+        note = ("some candidates have no partial version's bag-of-features (stored before it existed, or too small "
+                "to cut): compared by their own; `sparseshape reindex` adds it to the former")
+    return partial_l1_distances(query, level_histograms(own), level_histograms(versions)), note
 
 
 def _all_finite(query: np.ndarray | None, candidates: np.ndarray) -> bool:

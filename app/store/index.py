@@ -22,6 +22,7 @@ from app.store.models import Dictionary, Shape, ShapeStatus
 from sparseshape.bof import N_SHAPE_DNA, N_WORDS
 from sparseshape.covariance import covariance_length
 from sparseshape.distribution import N_BINS
+from sparseshape.levels import histogram_levels
 from sparseshape.ranking import affinity_levels
 
 
@@ -34,9 +35,11 @@ class IndexSnapshot:
     dictionaries: np.ndarray  # (S, d, K) float32, C-contiguous
     labels: np.ndarray  # (S,) object (str or None)
     thumbnails: np.ndarray  # (S,) bool: a thumbnail blob exists
-    # (S, N_WORDS) float16: bag-of-features histograms (sparseshape.bof; the evaluation rounds them the same way),
-    # NaN rows where none
+    # (S, N_WORDS) uint8: bag-of-features histograms as levels (sparseshape.bof, sparseshape.levels; the evaluation
+    # rounds them the same way), zero rows where none; and of its partial version's capped surface, zero rows where
+    # none
     bof: np.ndarray
+    version_bof: np.ndarray
     # (S, N_SHAPE_DNA) float16: Shape-DNA (sparseshape.bof; the evaluation's fusion rounds it the same way), NaN
     # rows where none
     shape_dna: np.ndarray
@@ -102,7 +105,8 @@ def empty_snapshot(n_times: int = 10, n_atoms: int = 12) -> IndexSnapshot:
         np.zeros((0, n_times, n_atoms), dtype=np.float32),
         np.zeros(0, dtype=object),
         np.zeros(0, dtype=bool),
-        np.zeros((0, N_WORDS), dtype=np.float16),
+        np.zeros((0, N_WORDS), dtype=np.uint8),
+        np.zeros((0, N_WORDS), dtype=np.uint8),
         np.zeros((0, N_SHAPE_DNA), dtype=np.float16),
         np.zeros((0, covariance_length(n_times)), dtype=np.float16),
         np.zeros((0, covariance_length(n_times)), dtype=np.float16),
@@ -176,7 +180,7 @@ class ShapeIndex:
         # rows touched since the watermark (>=, and a small overlap: equal timestamps from another writer)
         query = self._searchable(
             Shape.id, Shape.label, Shape.thumbnail_key, Dictionary.data, Dictionary.n_times,
-            Dictionary.n_atoms, Dictionary.bof, Dictionary.shape_dna, Dictionary.covariance,
+            Dictionary.n_atoms, Dictionary.bof, Dictionary.version_bof, Dictionary.shape_dna, Dictionary.covariance,
             Dictionary.version_covariance, Dictionary.d2, Dictionary.version_d2, Dictionary.links,
         ).order_by(Shape.id)
         if self._watermark is not None and snap.size:
@@ -202,14 +206,14 @@ class ShapeIndex:
         new_dicts = _dictionaries(fresh, snap.dictionaries.shape[1:])
         labels = _objects(_shared([r.label for r in fresh]))
         thumbnails = np.array([bool(r.thumbnail_key) for r in fresh], dtype=bool)
-        bofs = _vectors(fresh, "bof", N_WORDS).astype(np.float16)
+        bofs, version_bofs = (histogram_levels(_vectors(fresh, name, N_WORDS)) for name in ("bof", "version_bof"))
         dnas = _vectors(fresh, "shape_dna", N_SHAPE_DNA).astype(np.float16)
         covariances = _vectors(fresh, "covariance", snap.covariance.shape[1]).astype(np.float16)
         versions = _vectors(fresh, "version_covariance", snap.covariance.shape[1]).astype(np.float16)
         d2s, version_d2s = _histograms(fresh, "d2"), _histograms(fresh, "version_d2")
         link_ids, link_affinities, linked = _links(fresh)
-        new_columns = [new_ids, new_dicts, labels, thumbnails, bofs, dnas, covariances, versions, d2s, version_d2s,
-                       link_ids, link_affinities, linked]  # in the order of IndexSnapshot's fields
+        new_columns = [new_ids, new_dicts, labels, thumbnails, bofs, version_bofs, dnas, covariances, versions, d2s,
+                       version_d2s, link_ids, link_affinities, linked]  # in the order of IndexSnapshot's fields
         added = ~np.isin(new_ids, snap.ids)
         if (keep | reread).all() and (snap.size == 0 or not added.any() or new_ids[added][0] > snap.ids[-1]):
             # the usual case: nothing gone and new shapes above every held id (they become ready in id order):

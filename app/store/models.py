@@ -135,6 +135,10 @@ class Dictionary(Base):
     # uint8 (32,): the D2 distribution of its partial version (Params.augment), which a partial query is also
     # compared with; empty for a shape that has no version; NULL before the column
     version_d2: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
+    # float32 (64,): the HKS bag-of-features of its partial version's capped surface (Params.augment;
+    # ShapeDescription.version_features), which a partial query's is compared with too; empty for a shape that has
+    # no version; NULL before the column
+    version_bof: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
     # k int64 shape ids, then k float32 affinities: the shape's nearest others under the complete ranking, which
     # a diffusing ranking walks (`app.services.links`); NULL until `sparseshape relink` links it, empty when it
     # had no other shape to link to

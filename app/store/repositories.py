@@ -116,13 +116,14 @@ class ShapeRepository:
         self, shape_id: int, params_version: str, dictionary: np.ndarray, training_error: float | None,
         bof: np.ndarray | None = None, shape_dna: np.ndarray | None = None, covariance: np.ndarray | None = None,
         version_covariance: np.ndarray | None = None, d2: np.ndarray | None = None,
-        version_d2: np.ndarray | None = None,
+        version_d2: np.ndarray | None = None, version_bof: np.ndarray | None = None,
     ) -> None:
         """Replace the shape's dictionary for this params version (idempotent on re-run); ``bof``, ``shape_dna``
         and ``covariance`` are the shape's global descriptors (`sparseshape.bof`, `sparseshape.covariance`), None
         when its preset does not fuse; ``version_covariance`` its partial version's covariance (an empty array:
         the shape has no version); ``d2`` its D2 histogram (`sparseshape.distribution`, uint8) and ``version_d2``
-        its partial version's (empty: no version)."""
+        its partial version's (empty: no version); ``version_bof`` the bag-of-features of its partial version's
+        capped surface (empty: no version)."""
         array = np.ascontiguousarray(dictionary, dtype=np.float32)
         self.session.execute(
             delete(Dictionary).where(
@@ -143,6 +144,7 @@ class ShapeRepository:
                 version_covariance=_float32_bytes(version_covariance),
                 d2=_uint8_bytes(d2),
                 version_d2=_uint8_bytes(version_d2),
+                version_bof=_float32_bytes(version_bof),
             )
         )
         self.session.flush()

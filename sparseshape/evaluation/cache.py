@@ -94,7 +94,7 @@ DICTIONARY_CODE = (*VERSION_CODE, "sparse.py", "_kernels.py")
 CODE_MODULES = tuple(
     dict.fromkeys(
         (*CUT_CODE, *DESCRIPTOR_CODE, *BASELINE_CODE, *DICTIONARY_CODE, "similarity.py", "ranking.py",
-         "covariance.py", "evaluation/scoring.py", *DISTRIBUTION_CODE)
+         "covariance.py", "levels.py", "evaluation/scoring.py", *DISTRIBUTION_CODE)
     )
 )
 

@@ -55,6 +55,7 @@ from sparseshape.evaluation.tasks import (
     query_task,
 )
 from sparseshape.incomplete import DEFAULT_TARGETS, N_HOLES, PARTIAL_KINDS
+from sparseshape.levels import as_stored
 from sparseshape.pipeline import Params
 from sparseshape.ranking import (
     Ranking,
@@ -390,6 +391,7 @@ def _partial_queries(
     with run.timed("partial queries"):
         results = run.map(query_task, tasks, "partial queries")
     partial_d2 = _partial_distributions(run, database, db_d2, [task[0] for task in tasks])
+    versions = _PartialGlobals.of(database, run.ranking)
     labels = np.array([s.label for s, _ in database])
     walks = run.ranking.diffusion > 0 and run.ranking.diffusion_partial
     smooths = run.ranking.partial_smoothing > 0
@@ -416,6 +418,7 @@ def _partial_queries(
                 ours = fuse(ours, bof, run.ranking.fusion, exclude=i, also=also, scale=run.ranking.fusion_scale)
             elif run.ranking.fuses(has_boundary=True):  # the covariance and D2, each to the nearer version
                 rows = _partial_rows(run.ranking, covariance, partial_d2, position, level["strength"])
+                rows += versions.rows(run.ranking, level)
                 # the source stays among the candidates the rows are scaled over, as in a service that holds it
                 # and a leave-one-out check that drops it from the ranking only (bench.service_parity, issue 13)
                 (first, weight), rest = rows[0], rows[1:]
@@ -434,6 +437,50 @@ def _partial_queries(
     if not records:
         raise ValueError(f"no partial query could be made; see failures: {run.failures}")
     return records
+
+
+@dataclass(frozen=True)
+class _PartialGlobals:
+    """The HKS bag-of-features histograms and Shape-DNA a partial query's rows under ``partial_bof_fusion`` and
+    ``partial_dna_fusion`` are measured with: the database shapes' own and their partial versions' (NaN rows where
+    none), the histograms rounded to levels as the service's index holds them (`sparseshape.levels`)."""
+
+    own_bof: np.ndarray | None = None
+    version_bof: np.ndarray | None = None
+    own_dna: np.ndarray | None = None
+    version_dna: np.ndarray | None = None
+
+    @classmethod
+    def of(cls, database: list[Described], ranking: Ranking) -> _PartialGlobals:
+        if ranking.partial_bof_fusion == 0 and ranking.partial_dna_fusion == 0:
+            return cls()
+        vocabulary = bof.load_vocabulary()
+        own_bof = as_stored(np.stack([bof.bag_of_features(r["hks"], vocabulary) for _, r in database]))
+        own_dna = np.stack([r["dna"] for _, r in database]).astype(np.float16)
+        versions = as_stored(_rows_or_nan([r["version_bof"] for _, r in database], own_bof.shape[1]))
+        return cls(own_bof, versions, own_dna, _rows_or_nan([r["version_dna"] for _, r in database], own_dna.shape[1]))
+
+    def rows(self, ranking: Ranking, level: dict[str, Any]) -> list[tuple[np.ndarray, float]]:
+        """A partial query's BoF and Shape-DNA rows with their weights; a query without a capped surface's
+        features (nothing was capped) has none."""
+        rows = []
+        if ranking.partial_bof_fusion > 0 and level["capped_bof"] is not None:
+            assert self.own_bof is not None and self.version_bof is not None
+            row = bof.partial_l1_distances(as_stored(level["capped_bof"]), self.own_bof, self.version_bof)
+            rows.append((row, ranking.partial_bof_fusion))
+        if ranking.partial_dna_fusion > 0 and level["capped_dna"] is not None:
+            assert self.own_dna is not None and self.version_dna is not None
+            row = bof.partial_shape_dna_distances(level["capped_dna"], self.own_dna, self.version_dna)
+            rows.append((row, ranking.partial_dna_fusion))
+        return rows
+
+
+def _rows_or_nan(rows: list[np.ndarray | None], width: int) -> np.ndarray:
+    out = np.full((len(rows), width), np.nan, dtype=np.float64)
+    for i, row in enumerate(rows):
+        if row is not None:
+            out[i] = row
+    return out
 
 
 @dataclass(frozen=True)
@@ -533,8 +580,8 @@ def _shipped_bof(database: list[Described], ranking: Ranking) -> np.ndarray | No
     if not ranking.fuses(has_boundary=False):
         return None
     vocabulary = bof.load_vocabulary()
-    # rounded to float16, as the service's index holds them (a /similar query's own histogram comes from there too)
-    return np.stack([bof.bag_of_features(r["hks"], vocabulary) for _, r in database]).astype(np.float16)
+    # rounded to levels, as the service's index holds them (a /similar query's own histogram comes from there too)
+    return as_stored(np.stack([bof.bag_of_features(r["hks"], vocabulary) for _, r in database]))
 
 
 def _complete_ranking(

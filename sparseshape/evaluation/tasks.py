@@ -18,13 +18,14 @@ from typing import Any
 import numpy as np
 
 from sparseshape import pipeline
+from sparseshape.bof import GlobalFeatures
 from sparseshape.errors import ShapeError
 from sparseshape.evaluation import baselines
 from sparseshape.evaluation.cache import StageKeys, cache_file, cut_key, entry_key, load, save
 from sparseshape.evaluation.scoring import Scoring
 from sparseshape.incomplete import PARTIAL_KINDS, IncompleteShape, incomplete_levels
 from sparseshape.mesh import Mesh, load_mesh
-from sparseshape.pipeline import Params, describe_query, training_descriptors, version_descriptors
+from sparseshape.pipeline import Params, describe_query, training_descriptors, version_description
 
 
 @dataclass(frozen=True)
@@ -61,13 +62,15 @@ def database_task(path: str, sha256: str, params: Params, keys: StageKeys, cache
         problem = enough_descriptors(len(described["descriptors"]), params)
         if problem:
             return {"error": problem}
-        training, version_rows = described["descriptors"], None
+        training, version_rows, version_features = described["descriptors"], None, _features_entry(None)
         if params.augment is not None:
             file = cache_file(cache, "version-descriptors", entry_key(keys.versions, sha256))
             versions = load(file)
             if versions is None:
-                versions = {"descriptors": version_descriptors(mesh(), params, keys.version_draw)}
+                rows, features = version_description(mesh(), params, keys.version_draw)
+                versions = {"descriptors": rows, **_features_entry(features)}
                 save(file, versions)
+            version_features = versions
             version_rows = versions["descriptors"]
             training = training_descriptors(training, version_rows, params)
         learned = _learned(training, params, keys.dictionaries, cache, sha256)
@@ -85,6 +88,8 @@ def database_task(path: str, sha256: str, params: Params, keys: StageKeys, cache
         "hks": features["hks"],
         "dna": features["dna"],
         "version_descriptors": version_rows,
+        "version_bof": _present(version_features["capped_bof"]),
+        "version_dna": _present(version_features["capped_dna"]),
         "seconds": float(described["seconds"]) + float(learned["seconds"]),
     }
 
@@ -122,6 +127,8 @@ def query_task(
                 "distances": distances,
                 "bof": baselines.bag_of_features(features["hks"], vocabulary),
                 "dna": features["dna"],
+                "capped_bof": _present(described["capped_bof"]),
+                "capped_dna": _present(described["capped_dna"]),
             }
         )
     return results
@@ -241,7 +248,21 @@ def _describe(mesh: Mesh, params: Params) -> dict[str, Any]:
         "boundary_excluded": query.boundary_vertices_excluded,
         "described_pieces": sum(piece.used for piece in query.pieces),
         "seconds": time.perf_counter() - started,
+        **_features_entry(query.capped_features),
     }
+
+
+def _features_entry(features: GlobalFeatures | None) -> dict[str, np.ndarray]:
+    """A capped surface's histogram and Shape-DNA as the cache holds them: the histogram as computed (a fusion
+    rounds it as the service's index does, `sparseshape.levels`), Shape-DNA rounded to float16 as the index holds
+    it; empty arrays where there are none."""
+    if features is None:
+        return {"capped_bof": np.zeros(0, np.float32), "capped_dna": np.zeros(0, np.float16)}
+    return {"capped_bof": features.histogram.astype(np.float32), "capped_dna": features.shape_dna.astype(np.float16)}
+
+
+def _present(values: np.ndarray) -> np.ndarray | None:
+    return None if values.size == 0 else values
 
 
 def _baseline_features(mesh: Mesh, params: Params) -> dict[str, Any]:

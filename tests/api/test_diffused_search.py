@@ -16,6 +16,7 @@ from sparseshape import describe_query, load_mesh
 from sparseshape.bof import global_descriptors, l1_distances, shape_dna_distances
 from sparseshape.covariance import covariance_distances, log_covariance
 from sparseshape.distribution import d2_distances, d2_histogram
+from sparseshape.levels import as_stored
 from sparseshape.ranking import PRESET_RANKINGS, affinity_levels, diffused, fuse, links_graph
 from tests.api.test_fused_search import _stored
 from tests.conftest import mesh_bytes
@@ -89,7 +90,7 @@ def test_relink_stores_each_shapes_nearest_and_complete_queries_walk_them(backen
                               np.stack([stored["covariance"][i] for i in order])), RANKING.covariance_fusion),
         (d2_distances(d2_histogram(mesh.vertices, mesh.faces), np.stack([d2s[i] for i in order])), RANKING.d2_fusion),
     ]
-    bof = l1_distances(own.histogram, np.stack([stored["bof"][i] for i in order]))
+    bof = l1_distances(as_stored(own.histogram), as_stored(np.stack([stored["bof"][i] for i in order])))  # levels
     fused = fuse(distances, bof, RANKING.fusion, also=also, scale=RANKING.fusion_scale)
     at = {shape_id: position for position, shape_id in enumerate(order)}
     neighbours = np.array([[at[j] for j in links[i][0]] for i in order])

@@ -1,8 +1,8 @@
 """Complete queries are ranked by eq. 9 fused with the HKS bag-of-features, Shape-DNA and the covariance of the
-shape's descriptors; partial queries by eq. 9 fused with the covariance alone (to the nearer of a candidate's own
-and its partial version's); libraries with shapes stored before the histogram existed, by eq. 9 alone; shapes
-stored before Shape-DNA or the covariance existed, by the fusion without it. Through real HTTP (a live uvicorn and
-a worker), on SQLite.
+shape's descriptors; partial queries by eq. 9 fused with the covariance, D2 and the bag-of-features of their
+capped surface (each to the nearer of a candidate's own and its partial version's); libraries with shapes stored
+before the histogram existed, by eq. 9 alone; shapes stored before Shape-DNA or the covariance existed, by the
+fusion without it. Through real HTTP (a live uvicorn and a worker), on SQLite.
 
 The expected order is recomputed here from what the service stored: each shape's histogram, Shape-DNA and
 covariance (``dictionaries.bof``, ``dictionaries.shape_dna``, ``dictionaries.covariance``), the query's own (the
@@ -17,9 +17,10 @@ import sqlalchemy as sa
 from app.services.compute import describe_upload
 from app.store.models import utcnow
 from sparseshape import describe_query, load_mesh
-from sparseshape.bof import N_SHAPE_DNA, global_descriptors, l1_distances, shape_dna_distances
+from sparseshape.bof import N_SHAPE_DNA, global_descriptors, l1_distances, partial_l1_distances, shape_dna_distances
 from sparseshape.covariance import covariance_distances, covariance_length, log_covariance, partial_distances
 from sparseshape.distribution import N_BINS, d2_distances, d2_histogram, partial_d2_distances
+from sparseshape.levels import as_stored
 from sparseshape.ranking import PRESET_RANKINGS, fuse
 from tests.conftest import SHAPE_CLASSES, mesh_bytes, procedural_mesh
 
@@ -76,7 +77,7 @@ def test_complete_queries_are_fused_and_partial_ones_raw(make_settings, live_ser
     own = global_descriptors(query_mesh)
     own_cov = log_covariance(describe_query(query_mesh, params).descriptors)
     own_d2 = d2_histogram(query_mesh.vertices, query_mesh.faces)
-    bof = l1_distances(own.histogram, np.stack([stored[i] for i in order]))
+    bof = l1_distances(as_stored(own.histogram), as_stored(np.stack([stored[i] for i in order])))  # as levels
     dna = shape_dna_distances(own.shape_dna, np.stack([dnas[i] for i in order]))[0]
     cov = covariance_distances(own_cov, np.stack([covs[i] for i in order]))
     d2 = d2_distances(own_d2, np.stack([d2s[i] for i in order]))
@@ -89,7 +90,8 @@ def test_complete_queries_are_fused_and_partial_ones_raw(make_settings, live_ser
     similar = service.client.get(f"/v1/shapes/{ids[0]}/similar", params={"top_k": 3}).json()
     assert similar["ranking"] == "fused"
 
-    # a partial query: fused with the covariance alone, to the nearer of each candidate's own and its version's
+    # a partial query: fused with the covariance, D2 and the histogram of its capped surface, each to the nearer of
+    # each candidate's own and its version's
     holed = _with_a_hole("sphere", 2)
     partial = _search_all(service, holed, len(ids))
     assert partial["query"]["boundary_vertices_excluded"] > 0
@@ -98,6 +100,8 @@ def test_complete_queries_are_fused_and_partial_ones_raw(make_settings, live_ser
     assert all(versions[i] is not None and versions[i].shape == covs[i].shape for i in ids)  # each has a version
     version_d2s = _stored(engine, "version_d2", np.uint8)
     assert all(version_d2s[i] is not None and version_d2s[i].shape == (N_BINS,) for i in ids)
+    version_bofs = _stored(engine, "version_bof")
+    assert all(version_bofs[i] is not None and version_bofs[i].shape == (64,) for i in ids)
     order = [m["shape_id"] for m in partial["matches"]]
     distances = np.array([m["distance"] for m in partial["matches"]])
     described = describe_upload(holed, "off", params)
@@ -105,9 +109,15 @@ def test_complete_queries_are_fused_and_partial_ones_raw(make_settings, live_ser
                             np.stack([versions[i] for i in order]))
     d2 = partial_d2_distances(described.d2, np.stack([d2s[i] for i in order]),
                               np.stack([version_d2s[i] for i in order]))
-    fused = fuse(distances, cov, ranking.partial_covariance_fusion, also=[(d2, ranking.partial_d2_fusion)],
-                 scale=ranking.fusion_scale)
+    capped = describe_query(load_mesh(holed, "off"), params).capped_features
+    assert described.bof is not None and np.array_equal(described.bof, as_stored(capped.histogram))
+    bof = partial_l1_distances(described.bof, as_stored(np.stack([stored[i] for i in order])),
+                               as_stored(np.stack([version_bofs[i] for i in order])))
+    also = [(d2, ranking.partial_d2_fusion), (bof, ranking.partial_bof_fusion)]
+    fused = fuse(distances, cov, ranking.partial_covariance_fusion, also=also, scale=ranking.fusion_scale)
     assert order == np.array(order)[np.lexsort((order, fused))].tolist()
+    without_bof = fuse(distances, cov, ranking.partial_covariance_fusion, also=also[:1], scale=ranking.fusion_scale)
+    assert not np.allclose(fused, without_bof)  # the histogram's row counted
 
     # a shape stored before Shape-DNA: the complete query is fused without it (the rest a quarter each), and says
     # why; then one stored before the covariance too (a third each), then before D2 too: eq. 9 and the histogram
@@ -127,7 +137,7 @@ def test_complete_queries_are_fused_and_partial_ones_raw(make_settings, live_ser
         assert body["ranking"] == "fused" and "reindex" in body["ranking_reason"]
         order = [m["shape_id"] for m in body["matches"]]
         distances = np.array([m["distance"] for m in body["matches"]])
-        bof = l1_distances(own.histogram, np.stack([stored[i] for i in order]))
+        bof = l1_distances(as_stored(own.histogram), as_stored(np.stack([stored[i] for i in order])))
         bof_weight, cov_weight, d2_weight = expected_weights
         also = []
         if cov_weight:
@@ -171,15 +181,15 @@ def test_shape_dna_and_the_covariance_decide_between_candidates_that_eq9_and_the
     from app.store.index import IndexSnapshot, no_links
 
     n = 3
-    histograms = np.full((n, 64), 1 / 64, dtype=np.float32)
+    histograms = np.full((n, 64), 255, dtype=np.uint8)  # flat, as levels (sparseshape.levels)
     weyl = (4 * np.pi * np.arange(1, N_SHAPE_DNA + 1)).astype(np.float32)
     dnas = np.stack([weyl * 1.5, weyl * 1.01, weyl * 2.0])  # the query's is weyl: candidate 1 is nearest
     covariances = np.zeros((n, covariance_length(10)), np.float32)
     covariances[:, 0] = [0.5, 0.5, 0.1]  # the query's is 0: candidate 2 is nearest
     candidates = IndexSnapshot(
         np.arange(1, n + 1), np.zeros((n, 10, 12), np.float32), np.array(["a"] * n, dtype=object),
-        np.zeros(n, bool), histograms, dnas, covariances, covariances.copy(), np.full((n, N_BINS), 7, np.uint8),
-        np.full((n, N_BINS), 7, np.uint8), *no_links(n),
+        np.zeros(n, bool), histograms, histograms.copy(), dnas, covariances, covariances.copy(),
+        np.full((n, N_BINS), 7, np.uint8), np.full((n, N_BINS), 7, np.uint8), *no_links(n),
     )
     distances = np.array([0.1, 0.1, 0.1])
     services = SimpleNamespace(params=SimpleNamespace(preset="robust"))
@@ -188,7 +198,7 @@ def test_shape_dna_and_the_covariance_decide_between_candidates_that_eq9_and_the
     own_cov = np.zeros(covariance_length(10), np.float32)
 
     def rank(query_covariance=own_cov):
-        own = QueryGlobals(histograms[0], weyl, query_covariance, candidates.d2[0])
+        own = QueryGlobals(np.full(64, 1 / 64), weyl, query_covariance, candidates.d2[0])
         return _ranking_scores(services, candidates, distances, np.arange(n), query, own)
 
     scores, ranking, reason = rank()
@@ -228,8 +238,9 @@ def test_a_partial_query_is_fused_with_the_nearer_of_each_candidates_own_and_ver
     versions[0, 0] = 0.1  # candidate 0's version is nearer still
     candidates = IndexSnapshot(
         np.arange(1, n + 1), np.zeros((n, 10, 12), np.float32), np.array(["a"] * n, dtype=object),
-        np.zeros(n, bool), np.full((n, 64), 1 / 64, np.float16), np.ones((n, N_SHAPE_DNA), np.float32), own,
-        versions, np.full((n, N_BINS), 7, np.uint8), np.full((n, N_BINS), 7, np.uint8), *no_links(n),
+        np.zeros(n, bool), np.full((n, 64), 255, np.uint8), np.full((n, 64), 255, np.uint8),
+        np.ones((n, N_SHAPE_DNA), np.float32), own, versions, np.full((n, N_BINS), 7, np.uint8),
+        np.full((n, N_BINS), 7, np.uint8), *no_links(n),
     )
     distances = np.array([0.1, 0.1, 0.1])
     services = SimpleNamespace(params=SimpleNamespace(preset="robust"))
@@ -237,9 +248,9 @@ def test_a_partial_query_is_fused_with_the_nearer_of_each_candidates_own_and_ver
                       area=1.0)
     query_d2 = np.full(N_BINS, 7, np.uint8)  # every candidate's: D2 ties them
 
-    def rank(query_covariance=np.zeros(length, np.float32), d2=query_d2):
+    def rank(query_covariance=np.zeros(length, np.float32), d2=query_d2, bof=np.full(64, 1 / 64)):
         return _ranking_scores(services, candidates, distances, np.arange(n), query,
-                               QueryGlobals(covariance=query_covariance, d2=d2))
+                               QueryGlobals(bof=bof, covariance=query_covariance, d2=d2))
 
     scores, ranking, reason = rank()
     assert ranking == "fused" and reason is None and int(np.argmin(scores)) == 0
@@ -254,9 +265,51 @@ def test_a_partial_query_is_fused_with_the_nearer_of_each_candidates_own_and_ver
     candidates.version_d2[1] = 0  # stored before the version's D2: by its own (the same as the query's)
     scores, ranking, reason = rank(query_covariance=None)
     assert "partial version's D2" in reason and int(np.argmin(scores)) == 1
-    scores, ranking, reason = rank(query_covariance=None, d2=None)
-    assert ranking == "raw" and "covariance" in reason and "D2" in reason
+    scores, ranking, reason = rank(query_covariance=None, d2=None, bof=None)
+    assert ranking == "raw" and "covariance" in reason and "D2" in reason and "capped surface" in reason
     candidates.covariance[1] = np.nan
-    scores, ranking, reason = rank(d2=None)
+    scores, ranking, reason = rank(d2=None, bof=None)
     assert ranking == "raw" and "reindex" in reason
+
+
+def test_a_partial_query_is_fused_with_the_bag_of_features_of_the_nearer_version():
+    """Candidates equal in eq. 9, the covariance and D2 are told apart by the bag-of-features of the query's
+    capped surface, each by the nearer of its own histogram and its partial version's; a candidate without the
+    version's is compared by its own and the reason says so; a query without one (a stored shape's partial
+    /similar) is fused without it."""
+    from types import SimpleNamespace
+
+    from app.services.queries import QueryInfo
+    from app.services.search import QueryGlobals, _ranking_scores
+    from app.store.index import IndexSnapshot, no_links
+    from sparseshape.levels import as_stored, histogram_levels
+
+    n, length = 3, covariance_length(10)
+    rng = np.random.default_rng(3)
+    words = rng.dirichlet(np.ones(64), size=4)  # the query's histogram is words[0]
+    own = histogram_levels(words[[1, 2, 3]])
+    versions = own.copy()
+    versions[2] = histogram_levels(words[0] * 0.9 + words[3] * 0.1)  # candidate 2's version is the nearest
+    candidates = IndexSnapshot(
+        np.arange(1, n + 1), np.zeros((n, 10, 12), np.float32), np.array(["a"] * n, dtype=object),
+        np.zeros(n, bool), own, versions, np.ones((n, N_SHAPE_DNA), np.float32),
+        np.zeros((n, length), np.float16), np.zeros((n, length), np.float16), np.full((n, N_BINS), 7, np.uint8),
+        np.full((n, N_BINS), 7, np.uint8), *no_links(n),
+    )
+    services = SimpleNamespace(params=SimpleNamespace(preset="robust"))
+    query = QueryInfo(vertices=10, faces=16, descriptors=10, boundary_vertices_excluded=4, components_removed=0,
+                      area=1.0)
+
+    def rank(bof):
+        own = QueryGlobals(bof=bof, covariance=np.zeros(length, np.float32), d2=np.full(N_BINS, 7, np.uint8))
+        return _ranking_scores(services, candidates, np.array([0.1, 0.1, 0.1]), np.arange(n), query, own)
+
+    scores, ranking, reason = rank(as_stored(words[0]))
+    assert ranking == "fused" and reason is None and int(np.argmin(scores)) == 2
+    by_own = np.abs(as_stored(words[[1, 2, 3]]) - as_stored(words[0])).sum(axis=1)
+    candidates.version_bof[2] = 0  # stored before the version's histogram: by its own
+    scores, _, reason = rank(as_stored(words[0]))
+    assert "partial version's bag-of-features" in reason and int(np.argmin(scores)) == int(np.argmin(by_own))
+    scores, ranking, reason = rank(None)  # a partial /similar: fused without it
+    assert ranking == "fused" and "capped surface" in reason and np.allclose(scores, scores[0])
 

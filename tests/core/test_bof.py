@@ -13,6 +13,8 @@ from sparseshape.bof import (
     hks_signature,
     l1_distances,
     load_vocabulary,
+    partial_l1_distances,
+    partial_shape_dna_distances,
     procedural_vocabulary,
 )
 from sparseshape.mesh import clean_mesh
@@ -68,6 +70,20 @@ def test_hks_signature_and_histograms_reject_bad_input():
 def test_l1_distances_are_nan_for_rows_without_a_histogram():
     database = np.array([[0.5, 0.5], [np.nan, np.nan], [1.0, 0.0]])
     assert np.allclose(l1_distances(np.array([1.0, 0.0]), database), [1.0, np.nan, 0.0], equal_nan=True)
+
+
+def test_partial_distances_take_the_nearer_of_a_shape_and_its_version():
+    own = np.array([[1.0, 0.0], [0.5, 0.5], [0.0, 1.0]])
+    versions = np.array([[0.0, 1.0], [np.nan, np.nan], [1.0, 0.0]])  # the middle candidate has no version
+    query = np.array([0.0, 1.0])
+    # candidate 0: its version is the query; 1: its own only; 2: its own is nearer than its version
+    assert np.allclose(partial_l1_distances(query, own, versions), [0.0, 1.0, 0.0])
+    weyl = 4 * np.pi * np.arange(1, 4)
+    dna_own = np.stack([weyl, 2 * weyl])
+    dna_versions = np.stack([np.full(3, np.nan), weyl])
+    distances = partial_shape_dna_distances(weyl, dna_own, dna_versions)
+    assert distances == pytest.approx([0.0, 0.0])
+    assert partial_shape_dna_distances(2 * weyl, dna_own, dna_versions) == pytest.approx([np.sqrt(3), 0.0])
 
 
 def test_every_preset_has_a_ranking():

@@ -79,3 +79,7 @@ def test_a_partial_query_is_as_far_as_the_nearer_of_a_candidates_own_and_version
         Ranking(partial_covariance_fusion=0.75, partial_d2_fusion=0.5)
     with pytest.raises(ValueError, match="scope"):
         Ranking(partial_d2_fusion=0.25, scope="all")
+    assert Ranking(partial_bof_fusion=0.1).fuses(has_boundary=True)
+    assert not Ranking(partial_dna_fusion=0.1).fuses(has_boundary=False)
+    with pytest.raises(ValueError, match="sum to at most 1"):
+        Ranking(partial_covariance_fusion=0.25, partial_d2_fusion=0.25, partial_bof_fusion=0.25, partial_dna_fusion=0.3)

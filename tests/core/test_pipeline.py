@@ -257,3 +257,27 @@ def test_a_shape_described_as_it_is_gives_the_global_descriptors_of_a_second_sol
     apart = describe_query(pieces, replace(robust, bridge_share=None))
     np.testing.assert_array_equal(apart.global_features.histogram, global_descriptors(pieces).histogram)
     assert describe(closed, FAST).global_features is not None
+
+
+def test_a_capped_query_gets_the_global_descriptors_of_its_capped_surface():
+    """A partial query's histogram and Shape-DNA come from the solve of its capped surface (one eigenpair more),
+    read at its own vertices: nearer the whole shape's than those of the open cut as it is, and nothing for a
+    mesh that needed no cap. A stored shape keeps its first partial version's the same way."""
+    sphere = trimesh.creation.icosphere(subdivisions=4)
+    whole = clean_mesh(sphere.vertices * [1.0, 1.3, 0.8], sphere.faces)
+    keep = sphere.triangles_center[:, 2] < 0.5
+    cut = clean_mesh(sphere.vertices * [1.0, 1.3, 0.8], sphere.faces[keep])
+    robust = PRESETS["robust"]
+    capped = describe_query(cut, robust).capped_features
+    assert capped is not None and capped.histogram.shape == (64,) and capped.shape_dna.shape == (30,)
+    assert describe_query(whole, robust).capped_features is None
+    whole_features, open_features = global_descriptors(whole), global_descriptors(cut)
+    assert np.abs(capped.histogram - whole_features.histogram).sum() < np.abs(
+        open_features.histogram - whole_features.histogram).sum()
+    assert np.linalg.norm(capped.shape_dna - whole_features.shape_dna) < np.linalg.norm(
+        open_features.shape_dna - whole_features.shape_dna)
+    assert describe_query(cut, replace(robust, cap_holes=False)).capped_features is None
+    stored = describe(whole, replace(robust, max_iter=5))
+    assert stored.version_features is not None
+    first = describe_query(stored.version_meshes[0], robust).capped_features
+    np.testing.assert_array_equal(stored.version_features.histogram, first.histogram)

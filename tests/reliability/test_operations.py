@@ -149,11 +149,13 @@ def test_reindex_also_redescribes_shapes_stored_without_a_global_descriptor(make
     writer = session_factory(engine, write=True)
     blobs = BlobStore(settings.data_dir)
     histogram, dna, cov = np.full(64, 1 / 64), np.arange(1, 31, dtype=np.float32), np.zeros(55, np.float32)
-    stored = ((57, 0, None, None, None, None), (58, 0, histogram, dna, cov, cov), (59, 12, None, None, None, None),
-              (60, 0, histogram, None, cov, cov), (61, 0, histogram, dna, None, cov),
-              (64, 0, histogram, dna, cov, None), (65, 0, histogram, dna, cov, np.zeros(0)))
+    vbof = np.full(64, 1 / 64)
+    stored = ((57, 0, None, None, None, None, vbof), (58, 0, histogram, dna, cov, cov, vbof),
+              (59, 12, None, None, None, None, vbof), (60, 0, histogram, None, cov, cov, vbof),
+              (61, 0, histogram, dna, None, cov, vbof), (64, 0, histogram, dna, cov, None, vbof),
+              (65, 0, histogram, dna, cov, np.zeros(0), np.zeros(0)), (68, 0, histogram, dna, cov, cov, None))
     with transaction(writer) as session:
-        for variant, boundary, bof, shape_dna, covariance, version in stored:
+        for variant, boundary, bof, shape_dna, covariance, version, version_bof in stored:
             shape, job = _shape(
                 session, blobs, mesh_bytes("torus", variant), status="ready", params_version=target,
                 boundary_vertices_excluded=boundary,
@@ -162,11 +164,13 @@ def test_reindex_also_redescribes_shapes_stored_without_a_global_descriptor(make
             ShapeRepository(session).put_dictionary(
                 shape.id, target, np.zeros((10, 12)), 0.0, bof=bof, shape_dna=shape_dna, covariance=covariance,
                 version_covariance=version, d2=np.full(32, 9, np.uint8), version_d2=np.full(32, 9, np.uint8),
+                version_bof=version_bof,
             )
-    # every shape without a histogram, a Shape-DNA, a descriptor covariance or its version's, the open one
-    # (boundary 12) too: it is a candidate like any other; those with all four are current, and so is the one whose
-    # version's is empty (it has no partial version: describing it again would not give it one)
-    assert "5 shape(s) to re-describe, 5 job(s) queued now" in _cli(settings, "reindex", "--no-wait").stdout
+    # every shape without a histogram, a Shape-DNA, a descriptor covariance or its version's, or its version's
+    # histogram (68), the open one (boundary 12) too: it is a candidate like any other; those with all of them are
+    # current, and so is the one whose version's are empty (it has no partial version: describing it again would
+    # not give it one)
+    assert "6 shape(s) to re-describe, 6 job(s) queued now" in _cli(settings, "reindex", "--no-wait").stdout
     engine.dispose()
 
 
@@ -192,7 +196,8 @@ def test_reindex_fills_a_missing_covariance_from_the_stored_descriptors_without_
             session.execute(update(Job).where(Job.id == job.id).values(status="done"))
             ShapeRepository(session).put_dictionary(shape.id, target, np.zeros((10, 12)), 0.0, bof=histogram,
                                                     shape_dna=dna, version_covariance=np.zeros(55),
-                                                    d2=np.full(32, 9, np.uint8), version_d2=np.zeros(0, np.uint8))
+                                                    d2=np.full(32, 9, np.uint8), version_d2=np.zeros(0, np.uint8),
+                                                    version_bof=np.zeros(0, np.float32))
             ids.append(shape.id)
         before = session.get(Shape, ids[0]).updated_at
     out = _cli(settings, "reindex", "--no-wait").stdout
@@ -230,7 +235,8 @@ def test_reindex_fills_a_missing_d2_distribution_from_the_stored_mesh_without_a_
             session.execute(update(Job).where(Job.id == job.id).values(status="done"))
             ShapeRepository(session).put_dictionary(shape.id, target, np.zeros((10, 12)), 0.0, bof=histogram,
                                                     shape_dna=dna, covariance=cov, version_covariance=cov,
-                                                    version_d2=np.zeros(0, np.uint8))
+                                                    version_d2=np.zeros(0, np.uint8),
+                                                    version_bof=np.zeros(0, np.float32))
             ids.append(shape.id)
         before = session.get(Shape, ids[0]).updated_at
     out = _cli(settings, "reindex", "--no-wait").stdout

@@ -136,26 +136,31 @@ def test_a_ready_shape_without_its_dictionary_neither_shows_nor_reloads(store, m
     assert reloads == [False, False]  # no full reload for the row a load cannot read
 
 
-def test_bag_of_features_rows_follow_their_shapes_and_are_nan_where_none(store):
+def test_bag_of_features_rows_follow_their_shapes_and_are_zero_where_none(store):
     writer, index = store
     with transaction(writer) as session:
         a = _ready_shape(session, 1, "cat")
         b = _ready_shape(session, 2, "dog")
         histogram = np.linspace(0, 1, 64, dtype=np.float32)
+        version = histogram[::-1].copy()
         dna = np.linspace(12.5, 400.0, 30, dtype=np.float32)  # unit-area eigenvalues: about 4 pi i
         d2 = np.arange(32, dtype=np.uint8) * 8
         ShapeRepository(session).put_dictionary(b, "v1", np.full((10, 12), 2, dtype=np.float32), 0.0, bof=histogram,
-                                                shape_dna=dna, d2=d2)
+                                                shape_dna=dna, d2=d2, version_bof=version)
     snap = index.refresh()
-    assert snap.bof.shape == (2, 64) and snap.bof.dtype == np.float16  # held as float16 (docs/performance.md)
-    assert np.isnan(snap.bof[0]).all() and np.array_equal(snap.bof[1], histogram.astype(np.float16))
-    assert snap.shape_dna.dtype == np.float16 and np.isnan(snap.shape_dna[0]).all()  # Shape-DNA as float16 too
+    levels = np.round(histogram * 255).astype(np.uint8)  # held as levels, 255 at the largest bin
+    assert snap.bof.shape == (2, 64) and snap.bof.dtype == np.uint8  # (docs/performance.md)
+    assert not snap.bof[0].any() and np.array_equal(snap.bof[1], levels)  # 0: none
+    assert snap.version_bof.dtype == np.uint8 and not snap.version_bof[0].any()
+    np.testing.assert_array_equal(snap.version_bof[1], levels[::-1])
+    assert snap.shape_dna.dtype == np.float16 and np.isnan(snap.shape_dna[0]).all()  # Shape-DNA as float16
     np.testing.assert_array_equal(snap.shape_dna[1], dna.astype(np.float16))
     assert snap.d2.dtype == np.uint8 and not snap.d2[0].any() and snap.d2[1].tolist() == d2.tolist()  # 0: none
     dogs = snap.select(label="dog")
-    assert dogs.ids.tolist() == [b] and np.array_equal(dogs.bof[0], histogram.astype(np.float16))
+    assert dogs.ids.tolist() == [b] and np.array_equal(dogs.bof[0], levels)
     index.remove(a)
-    assert np.array_equal(index.snapshot().bof, histogram.astype(np.float16)[None, :])
+    assert np.array_equal(index.snapshot().bof, levels[None, :])
+    assert np.array_equal(index.snapshot().version_bof, levels[::-1][None, :])
 
 
 def test_shard_indexes_partition_the_library_by_id_and_follow_it_incrementally(store, settings):

@@ -77,3 +77,22 @@ def test_the_version_s_d2_comes_from_the_version_describe_cut(monkeypatch):
 
     monkeypatch.setattr(sparseshape.pipeline, "partial_versions", no_second_cut)
     np.testing.assert_array_equal(version_d2(mesh, FAST, description), cut_again)
+
+
+def test_the_version_s_bag_of_features_is_that_of_its_capped_surface():
+    """The job stores the histogram `describe` took of its version's capped surface: the version described again
+    as a query gives the same; a shape without a version stores an empty one, a preset that does not fuse none."""
+    from dataclasses import replace
+
+    from sparseshape import describe_query
+    from workers.describe import version_bof
+
+    sphere = trimesh.creation.icosphere(subdivisions=3)
+    mesh = clean_mesh(sphere.vertices * [1.0, 1.2, 0.9], sphere.faces)
+    description = describe(mesh, FAST)
+    stored = version_bof(description, FAST)
+    again = describe_query(description.version_meshes[0], FAST).capped_features
+    assert stored is not None and stored.shape == (64,)
+    np.testing.assert_array_equal(stored, again.histogram)
+    assert version_bof(replace(description, version_features=None), FAST).size == 0
+    assert version_bof(description, PRESETS["paper"]) is None
