@@ -9,6 +9,8 @@ Levels keep a histogram's shape and drop its scale; a comparison reads them back
 
 from __future__ import annotations
 
+from typing import overload
+
 import numpy as np
 
 
@@ -31,6 +33,14 @@ def level_histograms(levels: np.ndarray) -> np.ndarray:
     with np.errstate(invalid="ignore", divide="ignore"):
         out = rows / rows.sum(axis=1, keepdims=True)
     return out.reshape(counts.shape)
+
+
+@overload
+def as_stored(histogram: np.ndarray) -> np.ndarray: ...
+
+
+@overload
+def as_stored(histogram: None) -> None: ...
 
 
 def as_stored(histogram: np.ndarray | None) -> np.ndarray | None:

@@ -67,8 +67,8 @@ def database_task(path: str, sha256: str, params: Params, keys: StageKeys, cache
             file = cache_file(cache, "version-descriptors", entry_key(keys.versions, sha256))
             versions = load(file)
             if versions is None:
-                rows, features = version_description(mesh(), params, keys.version_draw)
-                versions = {"descriptors": rows, **_features_entry(features)}
+                rows, capped = version_description(mesh(), params, keys.version_draw)
+                versions = {"descriptors": rows, **_features_entry(capped)}
                 save(file, versions)
             version_features = versions
             version_rows = versions["descriptors"]
