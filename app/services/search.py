@@ -499,8 +499,8 @@ def _partial_bof_row(
 ) -> tuple[np.ndarray | None, str | None]:
     """The partial query's bag-of-features distances to ``scored`` (or None) and what the reason should say."""
     if query is None or not np.isfinite(query).all():
-        return None, ("no bag-of-features of the query's capped surface (a stored shape keeps that of its surface "
-                      "as it is)")
+        return None, ("no bag-of-features of the query's capped surface (a stored shape keeps only that of its "
+                      "surface as it is)")
     own = candidates.bof[scored]
     if not own.any(axis=1).all():
         return None, "some candidates were stored without a bag-of-features: run `sparseshape reindex`"

@@ -114,7 +114,9 @@ def test_a_partial_query_label_filters_and_explain_are_the_local_ones(apps):
                  {"top_k": "3", "explain": "top"}):
         expected = _search(local, query, **form)
         got = _search(ray, query, **form)
-        assert expected["ranking"] == "raw"
+        # the library has histograms only (no covariance, no D2, no version's histogram): fused with the
+        # histogram of the query's capped surface against each candidate's own, and the reason says so
+        assert expected["ranking"] == "fused" and "partial version's bag-of-features" in expected["ranking_reason"]
         _same(expected, got)
         if "label" in form:
             assert {m["label"] for m in got["matches"]} == {form["label"]}
@@ -144,7 +146,7 @@ def test_under_the_threshold_the_shards_score_exhaustively_and_agree(apps):
     for client in apps:
         client.app.state.services.scorer.cascade = CascadeParams()  # exhaustive up to 5,000 shapes
     try:
-        for query in (mesh_bytes("capsule", 3), _with_a_hole("sphere", 2)):  # fused, then raw
+        for query in (mesh_bytes("capsule", 3), _with_a_hole("sphere", 2)):  # complete, then partial
             _same(_search(local, query, top_k="9"), _search(ray, query, top_k="9"))
     finally:
         for client in apps:
