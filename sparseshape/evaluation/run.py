@@ -269,15 +269,17 @@ def run_evaluation(
                 complete = _score(run, stack, [r["descriptors"] for _, r in database], "complete shapes")
         calibrator = _calibrator(run, stack, complete, [s.sha256 for s, _ in database])
         db_d2 = _distributions(run, database)  # read once: complete and partial queries fuse the same rows
+        shipped = _shipped_bof(database, ranking)  # the same histograms for complete and partial queries
         if complete is not None:
             library = _complete_ranking(
-                run, complete, db_dna, _shipped_bof(database, ranking), calibrator, db_covariance,
+                run, complete, db_dna, shipped if ranking.fuses(has_boundary=False) else None, calibrator,
+                db_covariance,
                 db_d2 if ranking.d2_fusion > 0 else None,
             )
             if ranking.mutual_proximity:  # each row against the others, its own source left out of them
                 library = np.stack([mutual_proximity(row, library, exclude=i) for i, row in enumerate(library)])
         records = _partial_queries(
-            run, database, plan, scoring, vocabulary, (db_bof, db_dna), swept, calibrator, library, db_d2
+            run, database, plan, scoring, vocabulary, (db_bof, db_dna), swept, calibrator, library, db_d2, shipped
         )
         if "complete" in plan.kinds:
             assert library is not None
@@ -377,10 +379,12 @@ def _partial_queries(
     calibrator: Calibrator | None,
     library: np.ndarray | None = None,
     db_d2: np.ndarray | None = None,
+    shipped_bof: np.ndarray | None = None,
 ) -> list[dict[str, Any]]:
     """Cut, describe and score every partial query; one outcome record per query that worked. ``library`` is
     how each database shape ranks the others (`_complete_ranking`), which query expansion needs; ``db_d2`` the
-    database shapes' D2 histograms (`_distributions`), which ``partial_d2_fusion`` needs."""
+    database shapes' D2 histograms (`_distributions`), which ``partial_d2_fusion`` needs; ``shipped_bof`` their
+    histograms as the index holds them (`_shipped_bof`), which ``partial_bof_fusion`` needs."""
     if not plan.partial:
         return []
     sources = _choose_sources([s.label for s, _ in database], plan.per_class, plan.seed)
@@ -391,7 +395,7 @@ def _partial_queries(
     with run.timed("partial queries"):
         results = run.map(query_task, tasks, "partial queries")
     partial_d2 = _partial_distributions(run, database, db_d2, [task[0] for task in tasks])
-    versions = _PartialGlobals.of(database, run.ranking)
+    versions = _PartialGlobals.of(database, run.ranking, shipped_bof)
     labels = np.array([s.label for s, _ in database])
     walks = run.ranking.diffusion > 0 and run.ranking.diffusion_partial
     smooths = run.ranking.partial_smoothing > 0
@@ -451,11 +455,11 @@ class _PartialGlobals:
     version_dna: np.ndarray | None = None
 
     @classmethod
-    def of(cls, database: list[Described], ranking: Ranking) -> _PartialGlobals:
+    def of(cls, database: list[Described], ranking: Ranking, own_bof: np.ndarray | None) -> _PartialGlobals:
+        """``own_bof``: the database shapes' histograms as `_shipped_bof` gives them."""
         if ranking.partial_bof_fusion == 0 and ranking.partial_dna_fusion == 0:
             return cls()
-        vocabulary = bof.load_vocabulary()
-        own_bof = as_stored(np.stack([bof.bag_of_features(r["hks"], vocabulary) for _, r in database]))
+        assert own_bof is not None
         own_dna = np.stack([r["dna"] for _, r in database]).astype(np.float16)
         versions = as_stored(_rows_or_nan([r["version_bof"] for _, r in database], own_bof.shape[1]))
         return cls(own_bof, versions, own_dna, _rows_or_nan([r["version_dna"] for _, r in database], own_dna.shape[1]))
@@ -576,8 +580,9 @@ def _partial_record(
 
 def _shipped_bof(database: list[Described], ranking: Ranking) -> np.ndarray | None:
     """HKS-BoF histograms of the database under the vocabulary the service ships (`sparseshape.bof`), which is
-    what the service fuses complete queries with (the HKS-BoF baseline learns its words from the library)."""
-    if not ranking.fuses(has_boundary=False):
+    what the service fuses complete queries with, and partial ones under ``partial_bof_fusion`` (the HKS-BoF
+    baseline learns its words from the library); None where the ranking fuses neither."""
+    if not ranking.fuses(has_boundary=False) and ranking.partial_bof_fusion == 0 and ranking.partial_dna_fusion == 0:
         return None
     vocabulary = bof.load_vocabulary()
     # rounded to levels, as the service's index holds them (a /similar query's own histogram comes from there too)
