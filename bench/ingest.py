@@ -4,7 +4,7 @@
    ~5k/10k/15k/30k-vertex meshes (`bench.meshes.mesh_of_size`), on one core (BLAS and numba pinned to one thread),
    under each preset: `paper` (K-SVD's fixed 1,000 iterations) and `robust` (the service's default: hole capping,
    50 iterations, one partial version of the shape learned too); then what the describe job computes beside it
-   (`workers.describe`: the global descriptors complete queries are fused with, the D2 histograms of the shape
+   (`workers.describe`: the global descriptors complete queries are fused with, the shape distributions of the shape
    and its version, the thumbnail), and ``job_total``, the whole job but its database and blob writes.
 2. Throughput (shapes/minute) of 1 and 2 worker processes describing a batch, with the native thread pools pinned
    to one thread per process (what `app.runtime` does) and not pinned (library defaults).
@@ -237,7 +237,7 @@ def main() -> None:
     print(f"# bench.ingest: {result['nproc']} CPUs, load {load_start:.1f} -> {result['load_1min_end']:.1f}")
     if result["stages"]:
         keys = ["load+clean", "laplacian", "eigenpairs", "global", "descriptors", "versions", "ksvd", "total", "bof",
-                "d2", "thumbnail", "job_total", "cpu_total"]
+                "distribution", "thumbnail", "job_total", "cpu_total"]
         print(f"{'preset':>7} {'vertices':>8} {'desc':>6} {'iters':>5} " + " ".join(f"{k:>11}" for k in keys)
               + "   (median s, 1 thread)")
         for r in result["stages"]:

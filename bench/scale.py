@@ -115,11 +115,11 @@ def index_bytes(dictionaries: np.ndarray, row_labels: list[str]) -> dict:
     bof = np.zeros((S, N_WORDS), dtype=np.uint8)  # levels (sparseshape.levels), the shape's own and its version's
     dna = np.full((S, N_SHAPE_DNA), np.nan, dtype=np.float16)
     covariance = np.full((S, covariance_length(dictionaries.shape[1])), np.nan, dtype=np.float16)
-    d2 = np.zeros((S, N_BINS), dtype=np.uint8)
+    distribution = np.zeros((S, N_BINS), dtype=np.uint8)
     link_ids = np.zeros((S, N_LINKS), dtype=np.int32)  # every shape linked: the walk's columns at their size
     link_affinities = np.zeros((S, N_LINKS), dtype=np.uint8)
     snapshot = IndexSnapshot(ids, dictionaries, labels, np.zeros(S, dtype=bool), bof, bof, dna, covariance,
-                             covariance, d2, d2, link_ids, link_affinities, np.ones(S, dtype=bool))
+                             covariance, distribution, distribution, link_ids, link_affinities, np.ones(S, dtype=bool))
 
     def strings(column: np.ndarray) -> int:
         distinct = {id(v): v for v in column.tolist() if v is not None}
@@ -127,7 +127,8 @@ def index_bytes(dictionaries: np.ndarray, row_labels: list[str]) -> dict:
 
     parts = {name: int(getattr(snapshot, name).nbytes)
              for name in ("ids", "dictionaries", "thumbnails", "bof", "version_bof", "shape_dna", "covariance",
-                          "version_covariance", "d2", "version_d2", "link_ids", "link_affinities", "linked")}
+                          "version_covariance", "distribution", "version_distribution", "link_ids", "link_affinities",
+                          "linked")}
     parts["labels"] = strings(snapshot.labels)
     return {"index_bytes": sum(parts.values()), "index_bytes_by_column": parts}
 

@@ -1,5 +1,5 @@
 """Histograms held as uint8 levels, the largest bin at 255: how the service's index holds the bag-of-features
-histograms (`sparseshape.bof`; a quarter of float32) and how the D2 distributions are made
+histograms (`sparseshape.bof`; a quarter of float32) and how the shape distributions are made
 (`sparseshape.distribution`). A query's histogram is rounded the same way before it is compared with them, so that a
 stored shape's mesh uploaded as a query ranks as its /similar does, and the evaluation rounds its histograms alike.
 

@@ -63,19 +63,19 @@ class Ranking:
     covariance_fusion : float in [0, 1 - fusion - dna_fusion]
         Weight of the log-Euclidean distance between the covariances of the two shapes' own descriptors
         (`sparseshape.covariance`) in the same fusion, ours weighing ``1 - fusion - dna_fusion -
-        covariance_fusion - d2_fusion``.
-    d2_fusion : float in [0, 1 - fusion - dna_fusion - covariance_fusion]
-        Weight of the L1 distance between the two shapes' D2 shape distributions (`sparseshape.distribution`, the
+        covariance_fusion - distribution_fusion``.
+    distribution_fusion : float in [0, 1 - fusion - dna_fusion - covariance_fusion]
+        Weight of the L1 distance between the two shapes' shape distributions (`sparseshape.distribution`, the
         one extrinsic global descriptor) in the same fusion.
     partial_covariance_fusion : float in [0, 1]
         With ``scope="complete"``: a query *with* a boundary is fused too, with the covariance row alone at this
         weight, its distance to each candidate that to the nearer of the candidate's own covariance and its
         partial version's (`sparseshape.covariance.partial_distances`); 0: partial queries by eq. 9 alone.
-    partial_d2_fusion : float in [0, 1 - partial_covariance_fusion]
-        With ``scope="complete"``: a query with a boundary is fused with the D2 distance too, at this weight, to
-        the nearer of the candidate's own D2 distribution and its partial version's
-        (`sparseshape.distribution.partial_d2_distances`).
-    partial_bof_fusion : float in [0, 1 - partial_covariance_fusion - partial_d2_fusion]
+    partial_distribution_fusion : float in [0, 1 - partial_covariance_fusion]
+        With ``scope="complete"``: a query with a boundary is fused with the shape-distribution distance too, at this
+        weight, to the nearer of the candidate's own shape distribution and its partial version's
+        (`sparseshape.distribution.partial_distribution_distances`).
+    partial_bof_fusion : float in [0, 1 - partial_covariance_fusion - partial_distribution_fusion]
         With ``scope="complete"``: a query with a boundary is fused with the L1 distance between HKS
         bag-of-features histograms too, at this weight: the histogram of the query's capped surface
         (`ShapeDescription.capped_features`) to the nearer of the candidate's own and its partial version's
@@ -137,10 +137,10 @@ class Ranking:
     fusion_scale: str = "std"
     covariance_fusion: float = 0.0
     partial_covariance_fusion: float = 0.0
-    partial_d2_fusion: float = 0.0
+    partial_distribution_fusion: float = 0.0
     partial_bof_fusion: float = 0.0
     partial_dna_fusion: float = 0.0
-    d2_fusion: float = 0.0
+    distribution_fusion: float = 0.0
     mutual_proximity: bool = False
     diffusion: int = 0
     diffusion_partial: bool = False
@@ -168,17 +168,19 @@ class Ranking:
             raise ValueError(
                 f"covariance_fusion must be in [0, 1 - fusion - dna_fusion]; got {self.covariance_fusion}"
             )
-        if not 0 <= self.d2_fusion <= 1 - self.fusion - self.dna_fusion - self.covariance_fusion + 1e-12:
+        if not 0 <= self.distribution_fusion <= 1 - self.fusion - self.dna_fusion - self.covariance_fusion + 1e-12:
             raise ValueError(
-                f"d2_fusion must be in [0, 1 - fusion - dna_fusion - covariance_fusion]; got {self.d2_fusion}"
+                "distribution_fusion must be in [0, 1 - fusion - dna_fusion - covariance_fusion]; got "
+                f"{self.distribution_fusion}"
             )
         if not 0 <= self.partial_covariance_fusion <= 1:
             raise ValueError(f"partial_covariance_fusion must be in [0, 1]; got {self.partial_covariance_fusion}")
-        if not 0 <= self.partial_d2_fusion <= 1 - self.partial_covariance_fusion + 1e-12:
+        if not 0 <= self.partial_distribution_fusion <= 1 - self.partial_covariance_fusion + 1e-12:
             raise ValueError(
-                f"partial_d2_fusion must be in [0, 1 - partial_covariance_fusion]; got {self.partial_d2_fusion}"
+                "partial_distribution_fusion must be in [0, 1 - partial_covariance_fusion]; got "
+                f"{self.partial_distribution_fusion}"
             )
-        partial_weights = (self.partial_covariance_fusion, self.partial_d2_fusion, self.partial_bof_fusion,
+        partial_weights = (self.partial_covariance_fusion, self.partial_distribution_fusion, self.partial_bof_fusion,
                            self.partial_dna_fusion)
         if min(partial_weights) < 0 or sum(partial_weights) > 1 + 1e-12:
             raise ValueError("partial_bof_fusion and partial_dna_fusion must be >= 0 and the four partial weights "
@@ -212,8 +214,8 @@ class Ranking:
 
     def fuses(self, has_boundary: bool) -> bool:
         """Whether a query with (or without) a boundary is ranked by a fusion with the global descriptor."""
-        fused = self.fusion > 0 or self.dna_fusion > 0 or self.covariance_fusion > 0 or self.d2_fusion > 0
-        partial = (self.partial_covariance_fusion, self.partial_d2_fusion, self.partial_bof_fusion,
+        fused = self.fusion > 0 or self.dna_fusion > 0 or self.covariance_fusion > 0 or self.distribution_fusion > 0
+        partial = (self.partial_covariance_fusion, self.partial_distribution_fusion, self.partial_bof_fusion,
                    self.partial_dna_fusion)
         if has_boundary and max(partial) > 0:
             return True
@@ -564,18 +566,18 @@ def smoothed(
 # rows are scaled"): complete FT +0.004 to +0.005 pooled on three draws of the library's versions
 PRESET_RANKINGS: dict[str, Ranking] = {
     "paper": Ranking(),
-    "robust": Ranking(fusion=1 / 5, dna_fusion=1 / 5, covariance_fusion=1 / 5, d2_fusion=1 / 5,
-                      partial_covariance_fusion=1 / 4, partial_d2_fusion=1 / 4, partial_bof_fusion=1 / 8,
+    "robust": Ranking(fusion=1 / 5, dna_fusion=1 / 5, covariance_fusion=1 / 5, distribution_fusion=1 / 5,
+                      partial_covariance_fusion=1 / 4, partial_distribution_fusion=1 / 4, partial_bof_fusion=1 / 8,
                       fusion_scale="robust", diffusion=5),
 }
 
 
-def without(ranking: Ranking, shape_dna: bool = False, covariance: bool = False, d2: bool = False) -> Ranking:
-    """``ranking`` for candidates stored before Shape-DNA, the covariance or the D2 distribution was (``True``: leave
-    it out): what is left keeps its proportions (from a fifth each, without D2 a quarter each, which is the fusion
-    the `robust` preset ranked by before it; without the covariance too a third each, as before that)."""
+def without(ranking: Ranking, shape_dna: bool = False, covariance: bool = False, distribution: bool = False) -> Ranking:
+    """``ranking`` for candidates stored before Shape-DNA, the covariance or the shape distribution was (``True``: leave
+    it out): what is left keeps its proportions (from a fifth each, without the shape distribution a quarter each, which
+    is the fusion the `robust` preset ranked by before it; without the covariance too a third each, as before that)."""
     dropped = ((ranking.dna_fusion if shape_dna else 0.0) + (ranking.covariance_fusion if covariance else 0.0)
-               + (ranking.d2_fusion if d2 else 0.0))
+               + (ranking.distribution_fusion if distribution else 0.0))
     if dropped == 0:
         return ranking
     rest = 1 - dropped
@@ -584,5 +586,5 @@ def without(ranking: Ranking, shape_dna: bool = False, covariance: bool = False,
         fusion=ranking.fusion / rest,
         dna_fusion=0.0 if shape_dna else ranking.dna_fusion / rest,
         covariance_fusion=0.0 if covariance else ranking.covariance_fusion / rest,
-        d2_fusion=0.0 if d2 else ranking.d2_fusion / rest,
+        distribution_fusion=0.0 if distribution else ranking.distribution_fusion / rest,
     )

@@ -47,7 +47,8 @@ def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
         raise RuntimeError("describe() returned no dictionary")
     dictionary = description.dictionary
     extras = job_extras(mesh, description, params)
-    global_features, d2, d2_of_version = extras.global_features, extras.d2, extras.version_d2
+    global_features, distribution = extras.global_features, extras.distribution
+    distribution_of_version = extras.version_distribution
 
     descriptors_key = ctx.blobs.put_arrays(
         descriptors=np.asarray(description.descriptors, dtype=np.float32),
@@ -61,8 +62,8 @@ def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
     results = _results(description, descriptors_key, mesh_key, thumbnail_key, budgeted.simplified_from_vertices)
     if global_features is not None and description.global_features is None:  # a second solve was made
         results.timings["bof"] = round(extras.timings["bof"], 4)
-    if d2 is not None:
-        results.timings["d2"] = round(extras.timings["d2"], 4)
+    if distribution is not None:
+        results.timings["distribution"] = round(extras.timings["distribution"], 4)
     if budgeted.simplified:
         results.timings["simplify"] = round(simplify_s, 4)
 
@@ -74,7 +75,8 @@ def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
             shape_dna=None if global_features is None else global_features.shape_dna,
             covariance=None if global_features is None else log_covariance_or_none(description.descriptors),
             version_covariance=None if global_features is None else version_covariance(description),
-            d2=d2, version_d2=d2_of_version, version_bof=version_bof(description, params),
+            distribution=distribution, version_distribution=distribution_of_version,
+            version_bof=version_bof(description, params),
         )
 
     try:
@@ -87,57 +89,57 @@ def run_describe_job(ctx: JobContext, job: ClaimedJob) -> None:
 @dataclass
 class JobExtras:
     """What the describe job computes beside `describe`, with the seconds of each: ``bof`` (the global
-    descriptors' second solve where describe gave none, else nothing), ``d2`` and ``thumbnail``."""
+    descriptors' second solve where describe gave none, else nothing), ``distribution`` and ``thumbnail``."""
 
     global_features: GlobalFeatures | None
-    d2: np.ndarray | None
-    version_d2: np.ndarray | None
+    distribution: np.ndarray | None
+    version_distribution: np.ndarray | None
     thumbnail: bytes | None
     timings: dict[str, float] = field(default_factory=dict)
 
 
 def job_extras(mesh: Mesh, description: ShapeDescription, params: Params) -> JobExtras:
-    """The stored shape's global descriptors (`global_features_or_none`), its and its version's D2 histograms
+    """The stored shape's global descriptors (`global_features_or_none`), its and its version's shape distributions
     and its thumbnail: the rest of the job's computing (`bench.ingest` times the same)."""
-    from sparseshape.distribution import d2_or_none
+    from sparseshape.distribution import distribution_or_none
 
     started = time.perf_counter()
     global_features = global_features_or_none(mesh, description, params)
     bof_s = time.perf_counter() - started
     started = time.perf_counter()
-    d2 = d2_or_none(mesh.vertices, mesh.faces) if uses_d2(params) else None
-    d2_of_version = version_d2(mesh, params, description)
-    d2_s = time.perf_counter() - started
+    distribution = distribution_or_none(mesh.vertices, mesh.faces) if uses_distribution(params) else None
+    distribution_of_version = version_distribution(mesh, params, description)
+    distribution_s = time.perf_counter() - started
     started = time.perf_counter()
     thumbnail = render_thumbnail_or_none(mesh.vertices, mesh.faces)
-    timings = {"bof": bof_s, "d2": d2_s, "thumbnail": time.perf_counter() - started}
-    return JobExtras(global_features, d2, d2_of_version, thumbnail, timings)
+    timings = {"bof": bof_s, "distribution": distribution_s, "thumbnail": time.perf_counter() - started}
+    return JobExtras(global_features, distribution, distribution_of_version, thumbnail, timings)
 
 
-def uses_d2(params: Params) -> bool:
-    """Whether the preset's ranking fuses some query with the D2 distribution (`sparseshape.distribution`); a
+def uses_distribution(params: Params) -> bool:
+    """Whether the preset's ranking fuses some query with the shape distribution (`sparseshape.distribution`); a
     stored shape with a boundary gets one too, as it gets the other global descriptors."""
     from sparseshape.ranking import PRESET_RANKINGS
 
     ranking = PRESET_RANKINGS[params.preset]
-    return ranking.d2_fusion > 0 or ranking.partial_d2_fusion > 0
+    return ranking.distribution_fusion > 0 or ranking.partial_distribution_fusion > 0
 
 
-def version_d2(mesh: Mesh, params: Params, description: ShapeDescription | None = None) -> np.ndarray | None:
-    """The D2 histogram of the shape's partial version (the first of `sparseshape.pipeline.partial_versions`, the
+def version_distribution(mesh: Mesh, params: Params, description: ShapeDescription | None = None) -> np.ndarray | None:
+    """The shape distribution of the shape's partial version (the first of `sparseshape.pipeline.partial_versions`, the
     one its dictionary learned from: the same mesh gives the same version), which a partial query is also compared
     with; an empty array for a shape without one (as `version_covariance`); None when the preset's ranking does
-    not fuse partial queries with D2. The version ``description`` cut (`ShapeDescription.version_meshes`), or
-    without one cut again (about 0.13 s at 10,000 vertices)."""
-    from sparseshape.distribution import d2_or_none
+    not fuse partial queries with the shape distribution. The version ``description`` cut
+    (`ShapeDescription.version_meshes`), or without one cut again (about 0.13 s at 10,000 vertices)."""
+    from sparseshape.distribution import distribution_or_none
     from sparseshape.pipeline import partial_versions
     from sparseshape.ranking import PRESET_RANKINGS
 
-    if PRESET_RANKINGS[params.preset].partial_d2_fusion == 0:
+    if PRESET_RANKINGS[params.preset].partial_distribution_fusion == 0:
         return None
     cut = description.version_meshes if description is not None else ()
     versions = list(cut) if cut else partial_versions(mesh, params)
-    histogram = d2_or_none(versions[0].vertices, versions[0].faces) if versions else None
+    histogram = distribution_or_none(versions[0].vertices, versions[0].faces) if versions else None
     return np.zeros(0, dtype=np.uint8) if histogram is None else histogram
 
 

@@ -202,11 +202,11 @@ def reindex(
 ) -> None:
     """Queue describe jobs for shapes whose params_version differs from the target, and wait for them. Under a
     preset that fuses complete queries, also for shapes at the target stored without a bag-of-features, a
-    Shape-DNA, a descriptor covariance or a D2 distribution (described before they existed, or open shapes
+    Shape-DNA, a descriptor covariance or a shape distribution (described before they existed, or open shapes
     described by an earlier version, which stored none for them): until then a complete query is ranked by eq. 9
     alone, or fused without the missing one. A missing covariance is first filled from the shape's stored
-    descriptors and a missing D2 from its stored mesh, without a job; a missing partial version's covariance or D2
-    needs the shape described again (its versions are not stored).
+    descriptors and a missing shape distribution from its stored mesh, without a job; a missing partial version's
+    covariance or shape distribution needs the shape described again (its versions are not stored).
 
     Resumable: a rerun skips shapes already at the target and waits on jobs already queued. The workers
     describe with their own SPARSESHAPE_PRESET, which must be the target; the API serves only dictionaries of
@@ -240,22 +240,22 @@ def reindex(
         filled = _fill_covariances(settings, writer, target)
         if filled:
             console.print(f"filled the descriptor covariance of {filled} shape(s) from their stored descriptors")
-    if ranking.d2_fusion > 0:
-        filled = _fill_d2(settings, writer, target)
+    if ranking.distribution_fusion > 0:
+        filled = _fill_distribution(settings, writer, target)
         if filled:
-            console.print(f"filled the D2 distribution of {filled} shape(s) from their stored meshes")
+            console.print(f"filled the shape distribution of {filled} shape(s) from their stored meshes")
     if ranking.fuses(has_boundary=False):  # shapes stored without a global descriptor complete queries fuse with
         missing: ColumnElement[bool] = Dictionary.bof.is_(None)
         if ranking.dna_fusion > 0:
             missing = or_(missing, Dictionary.shape_dna.is_(None))
         if ranking.covariance_fusion > 0:
             missing = or_(missing, Dictionary.covariance.is_(None))
-        if ranking.d2_fusion > 0:
-            missing = or_(missing, Dictionary.d2.is_(None))
+        if ranking.distribution_fusion > 0:
+            missing = or_(missing, Dictionary.distribution.is_(None))
         if ranking.partial_covariance_fusion > 0 and params.augment is not None:  # versions are not stored: describe
             missing = or_(missing, Dictionary.version_covariance.is_(None))
-        if ranking.partial_d2_fusion > 0 and params.augment is not None:
-            missing = or_(missing, Dictionary.version_d2.is_(None))
+        if ranking.partial_distribution_fusion > 0 and params.augment is not None:
+            missing = or_(missing, Dictionary.version_distribution.is_(None))
         if ranking.partial_bof_fusion > 0 and params.augment is not None:
             missing = or_(missing, Dictionary.version_bof.is_(None))
         no_global = select(Dictionary.shape_id).where(Dictionary.params_version == target, missing)
@@ -297,18 +297,19 @@ def _fill_covariances(settings, writer, target: str) -> int:  # type: ignore[no-
     return _fill_from_blobs(settings, writer, target, Dictionary.covariance, Shape.descriptors_key, covariance)
 
 
-def _fill_d2(settings, writer, target: str) -> int:  # type: ignore[no-untyped-def]
-    """Give every ready shape at ``target`` stored without a D2 distribution (described before it existed) the D2
-    histogram of its stored mesh (`sparseshape.distribution`, the mesh its describe job described, held as
-    float32): about 40 ms a shape at 10,000 vertices, no job. Returns how many were filled (`_fill_from_blobs`)."""
+def _fill_distribution(settings, writer, target: str) -> int:  # type: ignore[no-untyped-def]
+    """Give every ready shape at ``target`` stored without a shape distribution (described before it existed, or
+    before it was the angle–distance histogram) the shape distribution of its stored mesh (`sparseshape.distribution`,
+    the mesh its describe job described, held as float32): about 40 ms a shape at 10,000 vertices, no job. Returns how
+    many were filled (`_fill_from_blobs`)."""
     from app.store.models import Dictionary, Shape
-    from sparseshape.distribution import d2_or_none
+    from sparseshape.distribution import distribution_or_none
 
-    def d2(arrays) -> bytes | None:  # type: ignore[no-untyped-def]
-        histogram = d2_or_none(arrays["vertices"], arrays["faces"])
+    def distribution(arrays) -> bytes | None:  # type: ignore[no-untyped-def]
+        histogram = distribution_or_none(arrays["vertices"], arrays["faces"])
         return None if histogram is None else histogram.tobytes()
 
-    return _fill_from_blobs(settings, writer, target, Dictionary.d2, Shape.mesh_key, d2)
+    return _fill_from_blobs(settings, writer, target, Dictionary.distribution, Shape.mesh_key, distribution)
 
 
 def _fill_from_blobs(settings, writer, target: str, column, blob_key, compute, batch: int = 500) -> int:  # type: ignore[no-untyped-def]

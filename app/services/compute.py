@@ -523,7 +523,7 @@ def describe_upload(data: bytes, fmt: str, params: Any, limits: Any = None) -> D
         shape_dna=None if global_features is None or partial
         else global_features.shape_dna.astype(np.float16).astype(np.float32),
         covariance=log_covariance_or_none(query.descriptors) if _uses_covariance(params) else None,
-        d2=_query_d2(mesh, query, params),
+        distribution=_query_distribution(mesh, query, params),
     )
 
 
@@ -549,11 +549,11 @@ def _uses_covariance(params: Any) -> bool:
     return ranking.covariance_fusion > 0 or ranking.partial_covariance_fusion > 0
 
 
-def _query_d2(mesh: Any, query: Any, params: Any) -> Any:
-    """The query's D2 histogram (`sparseshape.distribution`) when its preset fuses queries of its kind with it,
-    else None (timed as ``query.timings["d2"]``): of a complete query's largest piece, as stored shapes keep theirs
-    and as its bag-of-features is taken; of every piece of a partial one, as the evaluation measured it."""
-    from sparseshape.distribution import d2_or_none
+def _query_distribution(mesh: Any, query: Any, params: Any) -> Any:
+    """The query's shape distribution (`sparseshape.distribution`) when its preset fuses queries of its kind with it,
+    else None (timed as ``query.timings["distribution"]``): of a complete query's largest piece, as stored shapes keep
+    theirs and as its bag-of-features is taken; of every piece of a partial one, as the evaluation measured it."""
+    from sparseshape.distribution import distribution_or_none
     from sparseshape.pieces import split_pieces
     from sparseshape.ranking import PRESET_RANKINGS
 
@@ -561,12 +561,12 @@ def _query_d2(mesh: Any, query: Any, params: Any) -> Any:
         return None
     ranking = PRESET_RANKINGS[params.preset]
     partial = bool(query.boundary_vertices_excluded)
-    if (ranking.partial_d2_fusion if partial else ranking.d2_fusion) == 0:
+    if (ranking.partial_distribution_fusion if partial else ranking.distribution_fusion) == 0:
         return None
     started = time.perf_counter()
     described = mesh if partial else split_pieces(mesh)[0].mesh
-    histogram = d2_or_none(described.vertices, described.faces)
-    query.timings["d2"] = time.perf_counter() - started
+    histogram = distribution_or_none(described.vertices, described.faces)
+    query.timings["distribution"] = time.perf_counter() - started
     return histogram
 
 

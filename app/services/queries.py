@@ -155,8 +155,8 @@ class DescribedQuery:
     shape_dna : ndarray of shape (30,), float32, or None -- a query without boundary's Shape-DNA, with ``bof``
     covariance : ndarray, float32, or None -- the log-covariance of its descriptors (`sparseshape.covariance`), when
     the preset's ranking fuses some query with it
-    d2 : ndarray of shape (32,), uint8, or None -- the D2 histogram of the query (`sparseshape.distribution`), when
-    the preset's ranking fuses queries of its kind (with or without boundary) with it
+    distribution : ndarray of shape (32,), uint8, or None -- the shape distribution of the query
+    (`sparseshape.distribution`), when the preset's ranking fuses queries of its kind (with or without boundary) with it
     """
 
     descriptors: np.ndarray
@@ -168,7 +168,7 @@ class DescribedQuery:
     bof: np.ndarray | None = None
     shape_dna: np.ndarray | None = None
     covariance: np.ndarray | None = None
-    d2: np.ndarray | None = None
+    distribution: np.ndarray | None = None
 
     @property
     def nbytes(self) -> int:

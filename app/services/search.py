@@ -25,7 +25,7 @@ from app.store.repositories import ShapeRepository
 from sparseshape import similarity
 from sparseshape.bof import MIN_SHAPE_DNA_VERTICES, l1_distances, partial_l1_distances, shape_dna_distances
 from sparseshape.covariance import covariance_distances, partial_distances
-from sparseshape.distribution import d2_distances, partial_d2_distances
+from sparseshape.distribution import distribution_distances, partial_distribution_distances
 from sparseshape.levels import level_histograms
 from sparseshape.ranking import PRESET_RANKINGS, Ranking, diffused, fuse, links_graph, without
 
@@ -110,7 +110,7 @@ def search_upload(
     explained = None
     if isinstance(explain, int) and explain_dictionary is not None:
         explained = _explain(services, described, explain, explain_dictionary)
-    own = QueryGlobals(described.bof, described.shape_dna, described.covariance, described.d2)
+    own = QueryGlobals(described.bof, described.shape_dna, described.covariance, described.distribution)
     result = _rank(
         services, candidates, distances, described.describe_s, score_s, top_k, described.info, started, own=own
     )
@@ -175,12 +175,12 @@ def stored_query(
     distances, score_s = _score(services, snapshot, candidates, descriptors, top_k + 1, label or None, complete)
     at = snapshot.position(shape_id)  # its stored histogram, also when another label leaves it out
     own = QueryGlobals()
-    if at is not None:  # the covariance and D2 for partial queries too
+    if at is not None:  # the covariance and shape distribution for partial queries too
         # a stored shape's histogram is of its surface as it is: none for its partial /similar (a partial
         # query's is of its capped surface)
         own = QueryGlobals(level_histograms(snapshot.bof[at]) if complete else None,
                            snapshot.shape_dna[at] if complete else None,
-                           snapshot.covariance[at], snapshot.d2[at])
+                           snapshot.covariance[at], snapshot.distribution[at])
     return StoredQuery(candidates, distances, score_s, info, own)
 
 
@@ -248,7 +248,7 @@ class QueryGlobals:
     bof: np.ndarray | None = None
     shape_dna: np.ndarray | None = None
     covariance: np.ndarray | None = None
-    d2: np.ndarray | None = None
+    distribution: np.ndarray | None = None
 
 
 def _rank(
@@ -321,17 +321,19 @@ def _ranking_scores(
 ) -> tuple[np.ndarray, str, str | None]:
     """What ``positions`` are ranked by: eq. 9 (``"raw"``), or for a complete query under a preset that fuses,
     ``fuse(eq. 9, L1 bag-of-features distance, fusion, also=[(Shape-DNA distance, dna_fusion), (covariance
-    distance, covariance_fusion), (D2 distance, d2_fusion)])`` over the candidates with a finite distance, each
-    row standardised over them (``"fused"``; +inf elsewhere, as the scorer's non-candidates). Without a Shape-DNA,
-    a covariance or a D2 histogram for the query or some candidate (stored before it existed), the others keep
-    their proportions (`without`). The
+    distance, covariance_fusion), (shape-distribution distance, distribution_fusion)])`` over the candidates with a
+    finite distance, each row standardised over them (``"fused"``; +inf elsewhere, as the scorer's non-candidates).
+    Without a Shape-DNA, a covariance or a shape distribution for the query or some candidate (stored before it
+    existed), the others keep their proportions (`without`). The
     reason, when the preset fuses but this query is ranked raw or without one of them. Under a preset that
     diffuses (``Ranking.diffusion``) and with ``diffuse``, the fused scores re-ranked by a walk over the
     candidates' neighbour links (`_diffused_scores`, ``"diffused"``). A query with a boundary: `_partial_scores`."""
     ranking = PRESET_RANKINGS[services.params.preset]
-    query_bof, query_dna, query_covariance, query_d2 = own.bof, own.shape_dna, own.covariance, own.d2
+    query_bof, query_dna, query_covariance = own.bof, own.shape_dna, own.covariance
+    query_distribution = own.distribution
     if query.boundary_vertices_excluded != 0:
-        return _partial_scores(ranking, candidates, distances, positions, query_covariance, query_d2, query_bof)
+        return _partial_scores(ranking, candidates, distances, positions, query_covariance, query_distribution,
+                               query_bof)
     if ranking.fusion == 0:
         return distances, "raw", None
     if query_bof is None or not np.isfinite(query_bof).all():
@@ -353,11 +355,13 @@ def _ranking_scores(
     covariances = candidates.covariance[scored]
     no_dna = ranking.dna_fusion > 0 and not _all_finite(query_dna, dnas)
     no_covariance = ranking.covariance_fusion > 0 and not _all_finite(query_covariance, covariances)
-    d2s = candidates.d2[scored]
-    no_d2 = ranking.d2_fusion > 0 and (query_d2 is None or not query_d2.any() or not d2s.any(axis=1).all())
-    ranking = without(ranking, shape_dna=no_dna, covariance=no_covariance, d2=no_d2)
+    distributions = candidates.distribution[scored]
+    no_distribution = ranking.distribution_fusion > 0 and (
+        query_distribution is None or not query_distribution.any() or not distributions.any(axis=1).all()
+    )
+    ranking = without(ranking, shape_dna=no_dna, covariance=no_covariance, distribution=no_distribution)
     missing = [name for name, gone in (("Shape-DNA", no_dna), ("a descriptor covariance", no_covariance),
-                                       ("a D2 distribution", no_d2)) if gone]
+                                       ("a shape distribution", no_distribution)) if gone]
     reason = None
     if missing:
         reason = (f"some shapes were stored without {' or '.join(missing)}: fused without it; run "
@@ -369,9 +373,9 @@ def _ranking_scores(
     if ranking.covariance_fusion > 0:
         assert query_covariance is not None
         also.append((covariance_distances(query_covariance, covariances), ranking.covariance_fusion))
-    if ranking.d2_fusion > 0:
-        assert query_d2 is not None
-        also.append((d2_distances(query_d2, d2s), ranking.d2_fusion))
+    if ranking.distribution_fusion > 0:
+        assert query_distribution is not None
+        also.append((distribution_distances(query_distribution, distributions), ranking.distribution_fusion))
     scores = np.full(distances.shape, np.inf)
     scores[scored] = fuse(
         distances[scored], l1_distances(query_bof, histograms), ranking.fusion, also=also, scale=ranking.fusion_scale
@@ -418,17 +422,18 @@ def _partial_scores(
     distances: np.ndarray,
     positions: np.ndarray,
     query_covariance: np.ndarray | None,
-    query_d2: np.ndarray | None = None,
+    query_distribution: np.ndarray | None = None,
     query_bof: np.ndarray | None = None,
 ) -> tuple[np.ndarray, str, str | None]:
     """A query with a boundary: eq. 9 (``"raw"``), or under a ranking with ``partial_covariance_fusion``,
-    ``partial_d2_fusion`` and ``partial_bof_fusion`` ``fuse(eq. 9, covariance distance, partial_covariance_fusion,
-    also=[(D2 distance, partial_d2_fusion), (bag-of-features distance, partial_bof_fusion)])``, each distance to
-    the nearer of the candidate's own descriptor and its partial version's (`sparseshape.covariance.
-    partial_distances`, `sparseshape.distribution.partial_d2_distances`, `sparseshape.bof.partial_l1_distances`
-    with the histogram of the query's capped surface; its own alone for a candidate stored before the version's
-    existed, which the reason then says). Where the query or some candidate has no such descriptor, that row is
-    left out (the others keep their weights, eq. 9 the rest) and the reason says so; without any, eq. 9 alone."""
+    ``partial_distribution_fusion`` and ``partial_bof_fusion`` ``fuse(eq. 9, covariance distance,
+    partial_covariance_fusion, also=[(shape-distribution distance, partial_distribution_fusion), (bag-of-features
+    distance, partial_bof_fusion)])``, each distance to the nearer of the candidate's own descriptor and its partial
+    version's (`sparseshape.covariance. partial_distances`, `sparseshape.distribution.partial_distribution_distances`,
+    `sparseshape.bof.partial_l1_distances` with the histogram of the query's capped surface; its own alone for a
+    candidate stored before the version's existed, which the reason then says). Where the query or some candidate has no
+    such descriptor, that row is left out (the others keep their weights, eq. 9 the rest) and the reason says so;
+    without any, eq. 9 alone."""
     if not ranking.fuses(has_boundary=True):
         return distances, "raw", "the query has a boundary (a partial query): eq. 9 alone"
     scored = positions[np.isfinite(distances[positions])]
@@ -441,10 +446,10 @@ def _partial_scores(
         if row is not None:
             rows.append((row, ranking.partial_covariance_fusion))
         notes += [note] if note else []
-    if ranking.partial_d2_fusion > 0:
-        row, note = _partial_d2_row(candidates, scored, query_d2)
+    if ranking.partial_distribution_fusion > 0:
+        row, note = _partial_distribution_row(candidates, scored, query_distribution)
         if row is not None:
-            rows.append((row, ranking.partial_d2_fusion))
+            rows.append((row, ranking.partial_distribution_fusion))
         notes += [note] if note else []
     if ranking.partial_bof_fusion > 0:
         row, note = _partial_bof_row(candidates, scored, query_bof)
@@ -477,21 +482,21 @@ def _partial_covariance_row(
     return partial_distances(query, own, versions), note
 
 
-def _partial_d2_row(
+def _partial_distribution_row(
     candidates: IndexSnapshot, scored: np.ndarray, query: np.ndarray | None
 ) -> tuple[np.ndarray | None, str | None]:
-    """The partial query's D2 distances to ``scored`` (or None) and what the reason should say."""
+    """The partial query's shape-distribution distances to ``scored`` (or None) and what the reason should say."""
     if query is None or not query.any():
-        return None, "no D2 distribution for the query"
-    own = candidates.d2[scored]
+        return None, "no shape distribution for the query"
+    own = candidates.distribution[scored]
     if not own.any(axis=1).all():
-        return None, "some candidates were stored without a D2 distribution: run `sparseshape reindex`"
-    versions = candidates.version_d2[scored]
+        return None, "some candidates were stored without a shape distribution: run `sparseshape reindex`"
+    versions = candidates.version_distribution[scored]
     note = None
     if not versions.any(axis=1).all():
-        note = ("some candidates have no partial version's D2 distribution (stored before it existed, or too small "
+        note = ("some candidates have no partial version's shape distribution (stored before it existed, or too small "
                 "to cut): compared by their own; `sparseshape reindex` adds it to the former")
-    return partial_d2_distances(query, own, versions), note
+    return partial_distribution_distances(query, own, versions), note
 
 
 def _partial_bof_row(

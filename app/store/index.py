@@ -47,10 +47,10 @@ class IndexSnapshot:
     # descriptors, NaN rows where none; and of its partial version's (Params.augment), NaN rows where none
     covariance: np.ndarray
     version_covariance: np.ndarray
-    # (S, N_BINS) uint8: the D2 histogram of each shape (sparseshape.distribution), zero rows where none; and of
+    # (S, N_BINS) uint8: the shape distribution of each shape (sparseshape.distribution), zero rows where none; and of
     # its partial version's, zero rows where none
-    d2: np.ndarray
-    version_d2: np.ndarray
+    distribution: np.ndarray
+    version_distribution: np.ndarray
     # (S, N_LINKS) int32 and uint8: each shape's nearest others under the complete ranking (shape ids, -1 where
     # none) and their affinities in 255ths (`sparseshape.ranking.neighbour_links`, `affinity_levels`; stored by
     # `app.services.links`), which a diffusing ranking walks; and (S,) bool, whether a shape's links are known
@@ -181,7 +181,7 @@ class ShapeIndex:
         query = self._searchable(
             Shape.id, Shape.label, Shape.thumbnail_key, Dictionary.data, Dictionary.n_times,
             Dictionary.n_atoms, Dictionary.bof, Dictionary.version_bof, Dictionary.shape_dna, Dictionary.covariance,
-            Dictionary.version_covariance, Dictionary.d2, Dictionary.version_d2, Dictionary.links,
+            Dictionary.version_covariance, Dictionary.distribution, Dictionary.version_distribution, Dictionary.links,
         ).order_by(Shape.id)
         if self._watermark is not None and snap.size:
             query = query.where(Shape.updated_at >= self._watermark - timedelta(seconds=1))
@@ -210,10 +210,12 @@ class ShapeIndex:
         dnas = _vectors(fresh, "shape_dna", N_SHAPE_DNA).astype(np.float16)
         covariances = _vectors(fresh, "covariance", snap.covariance.shape[1]).astype(np.float16)
         versions = _vectors(fresh, "version_covariance", snap.covariance.shape[1]).astype(np.float16)
-        d2s, version_d2s = _histograms(fresh, "d2"), _histograms(fresh, "version_d2")
+        distributions = _histograms(fresh, "distribution")
+        version_distributions = _histograms(fresh, "version_distribution")
         link_ids, link_affinities, linked = _links(fresh)
-        new_columns = [new_ids, new_dicts, labels, thumbnails, bofs, version_bofs, dnas, covariances, versions, d2s,
-                       version_d2s, link_ids, link_affinities, linked]  # in the order of IndexSnapshot's fields
+        new_columns = [new_ids, new_dicts, labels, thumbnails, bofs, version_bofs, dnas, covariances, versions,
+                       distributions, version_distributions, link_ids, link_affinities,
+                       linked]  # in the order of IndexSnapshot's fields
         added = ~np.isin(new_ids, snap.ids)
         if (keep | reread).all() and (snap.size == 0 or not added.any() or new_ids[added][0] > snap.ids[-1]):
             # the usual case: nothing gone and new shapes above every held id (they become ready in id order):
@@ -268,7 +270,7 @@ def _vectors(rows: Sequence[Any], column: str, length: int) -> np.ndarray:
 
 
 def _histograms(rows: Sequence[Any], column: str) -> np.ndarray:
-    """(len(rows), N_BINS) uint8 from each row's ``column`` blob (a D2 histogram, `sparseshape.distribution`); a
+    """(len(rows), N_BINS) uint8 from each row's ``column`` blob (a shape distribution, `sparseshape.distribution`); a
     zero row (no counts) for a dictionary stored without one."""
     out = np.zeros((len(rows), N_BINS), dtype=np.uint8)
     for i, r in enumerate(rows):

@@ -129,12 +129,12 @@ class Dictionary(Base):
     # float32, the same length: the log-covariance of its partial version's descriptors (Params.augment), which a
     # partial query is also compared with; empty for a shape that has no version; NULL before the column
     version_covariance: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
-    # uint8 (32,): the D2 shape distribution of its mesh (sparseshape.distribution); NULL as ``bof`` is, and for
+    # uint8 (32,): the shape distribution of its mesh (sparseshape.distribution); NULL as ``bof`` is, and for
     # shapes described before the column
-    d2: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
-    # uint8 (32,): the D2 distribution of its partial version (Params.augment), which a partial query is also
+    distribution: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
+    # uint8 (32,): the shape distribution of its partial version (Params.augment), which a partial query is also
     # compared with; empty for a shape that has no version; NULL before the column
-    version_d2: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
+    version_distribution: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
     # float32 (64,): the HKS bag-of-features of its partial version's capped surface (Params.augment;
     # ShapeDescription.version_features), which a partial query's is compared with too; empty for a shape that has
     # no version; NULL before the column

@@ -115,15 +115,15 @@ class ShapeRepository:
     def put_dictionary(
         self, shape_id: int, params_version: str, dictionary: np.ndarray, training_error: float | None,
         bof: np.ndarray | None = None, shape_dna: np.ndarray | None = None, covariance: np.ndarray | None = None,
-        version_covariance: np.ndarray | None = None, d2: np.ndarray | None = None,
-        version_d2: np.ndarray | None = None, version_bof: np.ndarray | None = None,
+        version_covariance: np.ndarray | None = None, distribution: np.ndarray | None = None,
+        version_distribution: np.ndarray | None = None, version_bof: np.ndarray | None = None,
     ) -> None:
         """Replace the shape's dictionary for this params version (idempotent on re-run); ``bof``, ``shape_dna``
         and ``covariance`` are the shape's global descriptors (`sparseshape.bof`, `sparseshape.covariance`), None
         when its preset does not fuse; ``version_covariance`` its partial version's covariance (an empty array:
-        the shape has no version); ``d2`` its D2 histogram (`sparseshape.distribution`, uint8) and ``version_d2``
-        its partial version's (empty: no version); ``version_bof`` the bag-of-features of its partial version's
-        capped surface (empty: no version)."""
+        the shape has no version); ``distribution`` its shape distribution (`sparseshape.distribution`, uint8) and
+        ``version_distribution`` its partial version's (empty: no version); ``version_bof`` the bag-of-features of its
+        partial version's capped surface (empty: no version)."""
         array = np.ascontiguousarray(dictionary, dtype=np.float32)
         self.session.execute(
             delete(Dictionary).where(
@@ -142,8 +142,8 @@ class ShapeRepository:
                 shape_dna=_float32_bytes(shape_dna),
                 covariance=_float32_bytes(covariance),
                 version_covariance=_float32_bytes(version_covariance),
-                d2=_uint8_bytes(d2),
-                version_d2=_uint8_bytes(version_d2),
+                distribution=_uint8_bytes(distribution),
+                version_distribution=_uint8_bytes(version_distribution),
                 version_bof=_float32_bytes(version_bof),
             )
         )

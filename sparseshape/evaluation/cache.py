@@ -12,8 +12,8 @@ descriptors          the above (queries) or the mesh sha256 (database); `descrip
 baselines            the above; ``Params.laplacian``; source of ``BASELINE_CODE``
 versions             mesh sha256; the descriptors' key; ``Params.augment``; source of ``VERSION_CODE``
 dictionaries         mesh sha256; the full ``Params.version``; source of ``DICTIONARY_CODE``
-distributions        mesh sha256 (database shapes) or the cut (queries); source of ``DISTRIBUTION_CODE`` (the D2
-                     histogram has no parameter); a version's also the versions' key
+distributions        mesh sha256 (database shapes) or the cut (queries); source of ``DISTRIBUTION_CODE`` (the shape
+                     distribution has no parameter); a version's also the versions' key
 ===================  ==============================================================================================
 
 Every Params field is in exactly one of ``DESCRIPTOR_FIELDS``, ``DICTIONARY_FIELDS`` and ``LABEL_FIELDS``

@@ -40,10 +40,10 @@ from threadpoolctl import threadpool_limits
 
 from sparseshape import bof, calibration
 from sparseshape.covariance import covariance_distances, log_covariance, log_covariance_or_none
-from sparseshape.distribution import d2_distances, partial_d2_distances
+from sparseshape.distribution import distribution_distances, partial_distribution_distances
 from sparseshape.evaluation import baselines, measures, metrics
 from sparseshape.evaluation.cache import StageKeys, code_digest, dictionary_key
-from sparseshape.evaluation.distributions import d2_task, query_d2_task, version_d2_task
+from sparseshape.evaluation.distributions import distribution_task, query_distribution_task, version_distribution_task
 from sparseshape.evaluation.intervals import RESAMPLES
 from sparseshape.evaluation.measures import DEFAULT_KINDS, KINDS, MODES, PARTIAL, query_id
 from sparseshape.evaluation.report import METHODS, EvaluationReport
@@ -268,18 +268,19 @@ def run_evaluation(
             with run.timed("complete"):
                 complete = _score(run, stack, [r["descriptors"] for _, r in database], "complete shapes")
         calibrator = _calibrator(run, stack, complete, [s.sha256 for s, _ in database])
-        db_d2 = _distributions(run, database)  # read once: complete and partial queries fuse the same rows
+        db_distributions = _distributions(run, database)  # read once: complete and partial queries fuse the same rows
         shipped = _shipped_bof(database, ranking)  # the same histograms for complete and partial queries
         if complete is not None:
             library = _complete_ranking(
                 run, complete, db_dna, shipped if ranking.fuses(has_boundary=False) else None, calibrator,
                 db_covariance,
-                db_d2 if ranking.d2_fusion > 0 else None,
+                db_distributions if ranking.distribution_fusion > 0 else None,
             )
             if ranking.mutual_proximity:  # each row against the others, its own source left out of them
                 library = np.stack([mutual_proximity(row, library, exclude=i) for i, row in enumerate(library)])
         records = _partial_queries(
-            run, database, plan, scoring, vocabulary, (db_bof, db_dna), swept, calibrator, library, db_d2, shipped
+            run, database, plan, scoring, vocabulary, (db_bof, db_dna), swept, calibrator, library, db_distributions,
+            shipped,
         )
         if "complete" in plan.kinds:
             assert library is not None
@@ -378,13 +379,13 @@ def _partial_queries(
     swept: _Sweep | None,
     calibrator: Calibrator | None,
     library: np.ndarray | None = None,
-    db_d2: np.ndarray | None = None,
+    db_distributions: np.ndarray | None = None,
     shipped_bof: np.ndarray | None = None,
 ) -> list[dict[str, Any]]:
     """Cut, describe and score every partial query; one outcome record per query that worked. ``library`` is
-    how each database shape ranks the others (`_complete_ranking`), which query expansion needs; ``db_d2`` the
-    database shapes' D2 histograms (`_distributions`), which ``partial_d2_fusion`` needs; ``shipped_bof`` their
-    histograms as the index holds them (`_shipped_bof`), which ``partial_bof_fusion`` needs."""
+    how each database shape ranks the others (`_complete_ranking`), which query expansion needs; ``db_distributions``
+    the database shapes' shape distributions (`_distributions`), which ``partial_distribution_fusion`` needs;
+    ``shipped_bof`` their histograms as the index holds them (`_shipped_bof`), which ``partial_bof_fusion`` needs."""
     if not plan.partial:
         return []
     sources = _choose_sources([s.label for s, _ in database], plan.per_class, plan.seed)
@@ -394,7 +395,7 @@ def _partial_queries(
     ]
     with run.timed("partial queries"):
         results = run.map(query_task, tasks, "partial queries")
-    partial_d2 = _partial_distributions(run, database, db_d2, [task[0] for task in tasks])
+    partial_d2 = _partial_distributions(run, database, db_distributions, [task[0] for task in tasks])
     versions = _PartialGlobals.of(database, run.ranking, shipped_bof)
     labels = np.array([s.label for s, _ in database])
     walks = run.ranking.diffusion > 0 and run.ranking.diffusion_partial
@@ -420,7 +421,7 @@ def _partial_queries(
             if run.ranking.scope == "all" and run.ranking.fuses(has_boundary=True):  # as for complete queries
                 also = _global_rows(run.ranking, dna, covariance)
                 ours = fuse(ours, bof, run.ranking.fusion, exclude=i, also=also, scale=run.ranking.fusion_scale)
-            elif run.ranking.fuses(has_boundary=True):  # the covariance and D2, each to the nearer version
+            elif run.ranking.fuses(has_boundary=True):  # the covariance and distribution, each to the nearer version
                 rows = _partial_rows(run.ranking, covariance, partial_d2, position, level["strength"])
                 rows += versions.rows(run.ranking, level)
                 # the source stays among the candidates the rows are scaled over, as in a service that holds it
@@ -488,9 +489,9 @@ def _rows_or_nan(rows: list[np.ndarray | None], width: int) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class _PartialD2:
-    """The D2 histograms a partial query's D2 row is measured with: the database shapes' own and their versions'
-    (zero rows where none), and each job's queries, one per strength (None where none)."""
+class _PartialDistributions:
+    """The shape distributions a partial query's shape-distribution row is measured with: the database shapes' own and
+    their versions' (zero rows where none), and each job's queries, one per strength (None where none)."""
 
     own: np.ndarray
     versions: np.ndarray
@@ -500,34 +501,37 @@ class _PartialD2:
 
 def _partial_distributions(
     run: _Run, database: list[Described], own: np.ndarray | None, jobs: list[QueryJob]
-) -> _PartialD2 | None:
-    """What `_partial_rows` needs for ``partial_d2_fusion`` (None without it): ``own``, the database shapes' D2
-    histograms, beside their versions' and the queries'."""
-    if run.ranking.partial_d2_fusion == 0 or not jobs:
+) -> _PartialDistributions | None:
+    """What `_partial_rows` needs for ``partial_distribution_fusion`` (None without it): ``own``, the database shapes'
+    shape distributions, beside their versions' and the queries'."""
+    if run.ranking.partial_distribution_fusion == 0 or not jobs:
         return None
     assert own is not None
     tasks = [(str(s.path), s.sha256, run.params, run.keys, run.cache) for s, _ in database]
-    versions = np.stack(run.map(version_d2_task, tasks, "D2 of the versions"))
-    queries = run.map(query_d2_task, [(job, run.keys, run.cache) for job in jobs], "D2 of the partial queries")
-    return _PartialD2(own, versions, queries, jobs[0].strengths)
+    versions = np.stack(run.map(version_distribution_task, tasks, "shape distributions of the versions"))
+    queries = run.map(query_distribution_task, [(job, run.keys, run.cache) for job in jobs],
+                      "shape distributions of the partial queries")
+    return _PartialDistributions(own, versions, queries, jobs[0].strengths)
 
 
 def _partial_rows(
-    ranking: Ranking, covariance: np.ndarray | None, d2: _PartialD2 | None, job: int, strength: int
+    ranking: Ranking, covariance: np.ndarray | None, distribution: _PartialDistributions | None, job: int, strength: int
 ) -> list[tuple[np.ndarray, float]]:
     """The rows a partial query's eq. 9 row is fused with under ``scope="complete"``, each with its weight: the
-    covariance and the D2 distance, each to the nearer of the candidate's own and its partial version's."""
+    covariance and the shape-distribution distance, each to the nearer of the candidate's own and its partial
+    version's."""
     rows = []
     if ranking.partial_covariance_fusion > 0:
         if covariance is None:
             raise ValueError("partial_covariance_fusion needs the covariance distances of the query")
         rows.append((covariance, ranking.partial_covariance_fusion))
-    if ranking.partial_d2_fusion > 0:
-        assert d2 is not None
-        query = d2.queries[job][d2.strengths.index(strength)]
+    if ranking.partial_distribution_fusion > 0:
+        assert distribution is not None
+        query = distribution.queries[job][distribution.strengths.index(strength)]
         if query is None:
-            raise ValueError("partial_d2_fusion needs the D2 distribution of every partial query")
-        rows.append((partial_d2_distances(query, d2.own, d2.versions), ranking.partial_d2_fusion))
+            raise ValueError("partial_distribution_fusion needs the shape distribution of every partial query")
+        distances = partial_distribution_distances(query, distribution.own, distribution.versions)
+        rows.append((distances, ranking.partial_distribution_fusion))
     return rows
 
 
@@ -601,7 +605,7 @@ def _complete_ranking(
     """How each database shape, as a complete query, ranks the others under ``run.ranking`` before any query
     expansion: row i, lower is nearer; the diagonal means nothing. ``covariances``: the shapes'
     `sparseshape.covariance.log_covariance` rows, which a ranking with ``covariance_fusion`` fuses;
-    ``distributions`` their D2 histograms (`_distributions`), which one with ``d2_fusion`` fuses."""
+    ``distributions`` their shape distributions (`_distributions`), which one with ``distribution_fusion`` fuses."""
     ours = symmetrised(complete) if run.ranking.symmetric else complete
     if run.ranking.calibrates(has_boundary=False):
         assert calibrator is not None
@@ -610,48 +614,48 @@ def _complete_ranking(
         held = db_dna.astype(np.float16)  # as the service's index holds them (the Shape-DNA baseline: float64)
         dna = baselines.shape_dna_distances(held, held)
         fused_with = baselines.l1_distances(shipped_bof, shipped_bof)
-        between = d2 = None
+        between = distribution = None
         if covariances is not None and run.ranking.covariance_fusion > 0:
             between = np.stack([covariance_distances(c, covariances) for c in covariances])
         if distributions is not None:
-            d2 = np.stack([d2_distances(h, distributions) for h in distributions])
+            distribution = np.stack([distribution_distances(h, distributions) for h in distributions])
         ours = np.stack([
             fuse(row, fused_with[i], run.ranking.fusion, i, scale=run.ranking.fusion_scale,
                  also=_global_rows(run.ranking, dna[i], None if between is None else between[i],
-                                   None if d2 is None else d2[i]))
+                                   None if distribution is None else distribution[i]))
             for i, row in enumerate(ours)
         ])
     return ours
 
 
 def _global_rows(
-    ranking: Ranking, dna: np.ndarray, covariance: np.ndarray | None, d2: np.ndarray | None = None
+    ranking: Ranking, dna: np.ndarray, covariance: np.ndarray | None, distribution: np.ndarray | None = None
 ) -> list[tuple[np.ndarray, float]]:
-    """The Shape-DNA, covariance and D2 rows a query's eq. 9 row is fused with beside the bag-of-features
-    (`fuse`'s ``also``), each with its weight, where the ranking gives it one."""
+    """The Shape-DNA, covariance and shape distribution rows a query's eq. 9 row is fused with beside the
+    bag-of-features (`fuse`'s ``also``), each with its weight, where the ranking gives it one."""
     rows = [(dna, ranking.dna_fusion)] if ranking.dna_fusion > 0 else []
     if ranking.covariance_fusion > 0:
         if covariance is None:
             raise ValueError("covariance_fusion needs the covariance distances of the query")
         rows.append((covariance, ranking.covariance_fusion))
-    if ranking.d2_fusion > 0:
-        if d2 is None:
-            raise ValueError("d2_fusion needs the D2 distances of the query")
-        rows.append((d2, ranking.d2_fusion))
+    if ranking.distribution_fusion > 0:
+        if distribution is None:
+            raise ValueError("distribution_fusion needs the shape-distribution distances of the query")
+        rows.append((distribution, ranking.distribution_fusion))
     return rows
 
 
 def _distributions(run: _Run, database: list[Described]) -> np.ndarray | None:
-    """The database shapes' D2 histograms (`sparseshape.distribution`) where the ranking fuses some query with
+    """The database shapes' shape distributions (`sparseshape.distribution`) where the ranking fuses some query with
     them, else None. A shape without one (no area) would leave a NaN row; the evaluation's shapes all have one, so
     it raises instead of ranking on a partial fusion."""
-    if run.ranking.d2_fusion == 0 and run.ranking.partial_d2_fusion == 0:
+    if run.ranking.distribution_fusion == 0 and run.ranking.partial_distribution_fusion == 0:
         return None
     tasks = [(str(s.path), s.sha256, run.keys.distributions, run.cache) for s, _ in database]
-    histograms = run.map(d2_task, tasks, "D2 distributions")
+    histograms = run.map(distribution_task, tasks, "shape distributions")
     missing = [s.file for (s, _), h in zip(database, histograms, strict=True) if h is None]
     if missing:
-        raise ValueError(f"no D2 distribution for {missing[:5]}")
+        raise ValueError(f"no shape distribution for {missing[:5]}")
     return np.stack(histograms)
 
 

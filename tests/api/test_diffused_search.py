@@ -15,7 +15,7 @@ import sqlalchemy as sa
 from sparseshape import describe_query, load_mesh
 from sparseshape.bof import global_descriptors, l1_distances, shape_dna_distances
 from sparseshape.covariance import covariance_distances, log_covariance
-from sparseshape.distribution import d2_distances, d2_histogram
+from sparseshape.distribution import angle_distance_histogram, distribution_distances
 from sparseshape.levels import as_stored
 from sparseshape.ranking import PRESET_RANKINGS, affinity_levels, diffused, fuse, links_graph
 from tests.api.test_fused_search import _stored
@@ -83,12 +83,13 @@ def test_relink_stores_each_shapes_nearest_and_complete_queries_walk_them(backen
     mesh = load_mesh(query, "off")
     own = global_descriptors(mesh)
     stored = {c: _stored(engine, c) for c in ("bof", "shape_dna", "covariance")}
-    d2s = _stored(engine, "d2", np.uint8)
+    distributions = _stored(engine, "distribution", np.uint8)
     also = [
         (shape_dna_distances(own.shape_dna, np.stack([stored["shape_dna"][i] for i in order]))[0], RANKING.dna_fusion),
         (covariance_distances(log_covariance(describe_query(mesh, params).descriptors),
                               np.stack([stored["covariance"][i] for i in order])), RANKING.covariance_fusion),
-        (d2_distances(d2_histogram(mesh.vertices, mesh.faces), np.stack([d2s[i] for i in order])), RANKING.d2_fusion),
+        (distribution_distances(angle_distance_histogram(mesh.vertices, mesh.faces),
+                                np.stack([distributions[i] for i in order])), RANKING.distribution_fusion),
     ]
     bof = l1_distances(as_stored(own.histogram), as_stored(np.stack([stored["bof"][i] for i in order])))  # levels
     fused = fuse(distances, bof, RANKING.fusion, also=also, scale=RANKING.fusion_scale)

@@ -1,6 +1,6 @@
 """Complete queries are ranked by eq. 9 fused with the HKS bag-of-features, Shape-DNA and the covariance of the
-shape's descriptors; partial queries by eq. 9 fused with the covariance, D2 and the bag-of-features of their
-capped surface (each to the nearer of a candidate's own and its partial version's); libraries with shapes stored
+shape's descriptors; partial queries by eq. 9 fused with the covariance, shape distribution and the bag-of-features of
+their capped surface (each to the nearer of a candidate's own and its partial version's); libraries with shapes stored
 before the histogram existed, by eq. 9 alone; shapes stored before Shape-DNA or the covariance existed, by the
 fusion without it. Through real HTTP (a live uvicorn and a worker), on SQLite.
 
@@ -19,7 +19,12 @@ from app.store.models import utcnow
 from sparseshape import describe_query, load_mesh
 from sparseshape.bof import N_SHAPE_DNA, global_descriptors, l1_distances, partial_l1_distances, shape_dna_distances
 from sparseshape.covariance import covariance_distances, covariance_length, log_covariance, partial_distances
-from sparseshape.distribution import N_BINS, d2_distances, d2_histogram, partial_d2_distances
+from sparseshape.distribution import (
+    N_BINS,
+    angle_distance_histogram,
+    distribution_distances,
+    partial_distribution_distances,
+)
 from sparseshape.levels import as_stored
 from sparseshape.ranking import PRESET_RANKINGS, fuse
 from tests.conftest import SHAPE_CLASSES, mesh_bytes, procedural_mesh
@@ -61,10 +66,11 @@ def test_complete_queries_are_fused_and_partial_ones_raw(make_settings, live_ser
     assert all(dnas[i] is not None and dnas[i].shape == (N_SHAPE_DNA,) for i in ids)
     params = settings.params()
     assert all(covs[i] is not None and covs[i].shape == (covariance_length(params.n_times),) for i in ids)
-    d2s = _stored(engine, "d2", np.uint8)
-    assert all(d2s[i] is not None and d2s[i].shape == (N_BINS,) for i in ids)
+    distributions = _stored(engine, "distribution", np.uint8)
+    assert all(distributions[i] is not None and distributions[i].shape == (N_BINS,) for i in ids)
     ranking = PRESET_RANKINGS["robust"]
-    assert ranking.fusion > 0 and ranking.dna_fusion > 0 and ranking.covariance_fusion > 0 and ranking.d2_fusion > 0
+    assert ranking.fusion > 0 and ranking.dna_fusion > 0 and ranking.covariance_fusion > 0
+    assert ranking.distribution_fusion > 0
     assert ranking.partial_covariance_fusion > 0
 
     query = mesh_bytes("torus", 2)
@@ -76,12 +82,12 @@ def test_complete_queries_are_fused_and_partial_ones_raw(make_settings, live_ser
     query_mesh = load_mesh(query, "off")
     own = global_descriptors(query_mesh)
     own_cov = log_covariance(describe_query(query_mesh, params).descriptors)
-    own_d2 = d2_histogram(query_mesh.vertices, query_mesh.faces)
+    own_d2 = angle_distance_histogram(query_mesh.vertices, query_mesh.faces)
     bof = l1_distances(as_stored(own.histogram), as_stored(np.stack([stored[i] for i in order])))  # as levels
     dna = shape_dna_distances(own.shape_dna, np.stack([dnas[i] for i in order]))[0]
     cov = covariance_distances(own_cov, np.stack([covs[i] for i in order]))
-    d2 = d2_distances(own_d2, np.stack([d2s[i] for i in order]))
-    also = [(dna, ranking.dna_fusion), (cov, ranking.covariance_fusion), (d2, ranking.d2_fusion)]
+    distribution = distribution_distances(own_d2, np.stack([distributions[i] for i in order]))
+    also = [(dna, ranking.dna_fusion), (cov, ranking.covariance_fusion), (distribution, ranking.distribution_fusion)]
     fused = fuse(distances, bof, ranking.fusion, also=also, scale=ranking.fusion_scale)
     expected = np.array(order)[np.lexsort((order, fused))]
     assert order == expected.tolist()
@@ -90,16 +96,16 @@ def test_complete_queries_are_fused_and_partial_ones_raw(make_settings, live_ser
     similar = service.client.get(f"/v1/shapes/{ids[0]}/similar", params={"top_k": 3}).json()
     assert similar["ranking"] == "fused"
 
-    # a partial query: fused with the covariance, D2 and the histogram of its capped surface, each to the nearer of
-    # each candidate's own and its version's
+    # a partial query: fused with the covariance, shape distribution and the histogram of its capped surface, each to
+    # the nearer of each candidate's own and its version's
     holed = _with_a_hole("sphere", 2)
     partial = _search_all(service, holed, len(ids))
     assert partial["query"]["boundary_vertices_excluded"] > 0
     assert partial["ranking"] == "fused" and partial["ranking_reason"] is None
     versions = _stored(engine, "version_covariance")
     assert all(versions[i] is not None and versions[i].shape == covs[i].shape for i in ids)  # each has a version
-    version_d2s = _stored(engine, "version_d2", np.uint8)
-    assert all(version_d2s[i] is not None and version_d2s[i].shape == (N_BINS,) for i in ids)
+    version_distributions = _stored(engine, "version_distribution", np.uint8)
+    assert all(version_distributions[i] is not None and version_distributions[i].shape == (N_BINS,) for i in ids)
     version_bofs = _stored(engine, "version_bof")
     assert all(version_bofs[i] is not None and version_bofs[i].shape == (64,) for i in ids)
     order = [m["shape_id"] for m in partial["matches"]]
@@ -107,24 +113,24 @@ def test_complete_queries_are_fused_and_partial_ones_raw(make_settings, live_ser
     described = describe_upload(holed, "off", params)
     cov = partial_distances(described.covariance, np.stack([covs[i] for i in order]),
                             np.stack([versions[i] for i in order]))
-    d2 = partial_d2_distances(described.d2, np.stack([d2s[i] for i in order]),
-                              np.stack([version_d2s[i] for i in order]))
+    distribution = partial_distribution_distances(described.distribution, np.stack([distributions[i] for i in order]),
+                              np.stack([version_distributions[i] for i in order]))
     capped = describe_query(load_mesh(holed, "off"), params).capped_features
     assert described.bof is not None and np.array_equal(described.bof, as_stored(capped.histogram))
     bof = partial_l1_distances(described.bof, as_stored(np.stack([stored[i] for i in order])),
                                as_stored(np.stack([version_bofs[i] for i in order])))
-    also = [(d2, ranking.partial_d2_fusion), (bof, ranking.partial_bof_fusion)]
+    also = [(distribution, ranking.partial_distribution_fusion), (bof, ranking.partial_bof_fusion)]
     fused = fuse(distances, cov, ranking.partial_covariance_fusion, also=also, scale=ranking.fusion_scale)
     assert order == np.array(order)[np.lexsort((order, fused))].tolist()
     without_bof = fuse(distances, cov, ranking.partial_covariance_fusion, also=also[:1], scale=ranking.fusion_scale)
     assert not np.allclose(fused, without_bof)  # the histogram's row counted
 
     # a shape stored before Shape-DNA: the complete query is fused without it (the rest a quarter each), and says
-    # why; then one stored before the covariance too (a third each), then before D2 too: eq. 9 and the histogram
-    # a half each, robust's first fusion
+    # why; then one stored before the covariance too (a third each), then before the shape distribution too: eq. 9 and
+    # the histogram a half each, robust's first fusion
     for column, shape_id, expected_weights, wanted in (("shape_dna", ids[2], (0.25, 0.25, 0.25), "Shape-DNA"),
                                                        ("covariance", ids[3], (1 / 3, 0, 1 / 3), "covariance"),
-                                                       ("d2", ids[4], (0.5, 0, 0), "D2")):
+                                                       ("distribution", ids[4], (0.5, 0, 0), "shape distribution")):
         with engine.begin() as connection:
             connection.execute(sa.text(f"UPDATE dictionaries SET {column} = NULL WHERE shape_id = :id"),
                                {"id": shape_id})
@@ -143,7 +149,7 @@ def test_complete_queries_are_fused_and_partial_ones_raw(make_settings, live_ser
         if cov_weight:
             also.append((covariance_distances(own_cov, np.stack([covs[i] for i in order])), cov_weight))
         if d2_weight:
-            also.append((d2_distances(own_d2, np.stack([d2s[i] for i in order])), d2_weight))
+            also.append((distribution_distances(own_d2, np.stack([distributions[i] for i in order])), d2_weight))
         fused = fuse(distances, bof, bof_weight, also=also, scale=ranking.fusion_scale)
         assert order == np.array(order)[np.lexsort((order, fused))].tolist()
 
@@ -198,7 +204,7 @@ def test_shape_dna_and_the_covariance_decide_between_candidates_that_eq9_and_the
     own_cov = np.zeros(covariance_length(10), np.float32)
 
     def rank(query_covariance=own_cov):
-        own = QueryGlobals(np.full(64, 1 / 64), weyl, query_covariance, candidates.d2[0])
+        own = QueryGlobals(np.full(64, 1 / 64), weyl, query_covariance, candidates.distribution[0])
         return _ranking_scores(services, candidates, distances, np.arange(n), query, own)
 
     scores, ranking, reason = rank()
@@ -211,9 +217,9 @@ def test_shape_dna_and_the_covariance_decide_between_candidates_that_eq9_and_the
     assert ranking == "fused" and "Shape-DNA" in reason and int(np.argmin(scores)) == 2
     scores, _, reason = rank(query_covariance=None)  # neither: nothing tells them apart
     assert "Shape-DNA or a descriptor covariance" in reason and np.allclose(scores, scores[0])
-    candidates.d2[2] = 0  # candidate 2 stored before D2: fused without it, and said so
+    candidates.distribution[2] = 0  # candidate 2 stored before the shape distribution: fused without it, and said so
     _, ranking, reason = rank()
-    assert ranking == "fused" and "D2" in reason
+    assert ranking == "fused" and "shape distribution" in reason
     too_small = _ranking_scores(services, candidates, distances, np.arange(n), query, QueryGlobals())
     assert too_small[1] == "raw" and "10 vertices, fewer than the 32" in too_small[2]  # it says why
     stored = query.model_copy(update={"shape_id": 7})  # /similar of a shape stored before they existed
@@ -246,35 +252,35 @@ def test_a_partial_query_is_fused_with_the_nearer_of_each_candidates_own_and_ver
     services = SimpleNamespace(params=SimpleNamespace(preset="robust"))
     query = QueryInfo(vertices=10, faces=16, descriptors=10, boundary_vertices_excluded=4, components_removed=0,
                       area=1.0)
-    query_d2 = np.full(N_BINS, 7, np.uint8)  # every candidate's: D2 ties them
+    query_distribution = np.full(N_BINS, 7, np.uint8)  # every candidate's: the shape distribution ties them
 
-    def rank(query_covariance=np.zeros(length, np.float32), d2=query_d2, bof=np.full(64, 1 / 64)):
+    def rank(query_covariance=np.zeros(length, np.float32), distribution=query_distribution, bof=np.full(64, 1 / 64)):
         return _ranking_scores(services, candidates, distances, np.arange(n), query,
-                               QueryGlobals(bof=bof, covariance=query_covariance, d2=d2))
+                               QueryGlobals(bof=bof, covariance=query_covariance, distribution=distribution))
 
     scores, ranking, reason = rank()
     assert ranking == "fused" and reason is None and int(np.argmin(scores)) == 0
     candidates.version_covariance[0] = np.nan  # stored before the version's covariance: by its own
     scores, ranking, reason = rank()
     assert ranking == "fused" and "partial version" in reason and int(np.argmin(scores)) == 2
-    # D2 tells them apart too: candidate 1's version is the query's, the others' are far
-    candidates.version_d2[[0, 2]] = np.eye(N_BINS, dtype=np.uint8)[0] * 255
-    candidates.d2[[0, 2]] = np.eye(N_BINS, dtype=np.uint8)[0] * 255
-    scores, ranking, reason = rank(query_covariance=None)  # no covariance for the query: D2 alone decides
+    # the shape distribution tells them apart too: candidate 1's version is the query's, the others' are far
+    candidates.version_distribution[[0, 2]] = np.eye(N_BINS, dtype=np.uint8)[0] * 255
+    candidates.distribution[[0, 2]] = np.eye(N_BINS, dtype=np.uint8)[0] * 255
+    scores, ranking, reason = rank(query_covariance=None)  # no covariance for the query: the distribution alone decides
     assert ranking == "fused" and "covariance" in reason and int(np.argmin(scores)) == 1
-    candidates.version_d2[1] = 0  # stored before the version's D2: by its own (the same as the query's)
+    candidates.version_distribution[1] = 0  # stored before the version's: by its own (the same as the query's)
     scores, ranking, reason = rank(query_covariance=None)
-    assert "partial version's D2" in reason and int(np.argmin(scores)) == 1
-    scores, ranking, reason = rank(query_covariance=None, d2=None, bof=None)
-    assert ranking == "raw" and "covariance" in reason and "D2" in reason and "capped surface" in reason
+    assert "partial version's shape distribution" in reason and int(np.argmin(scores)) == 1
+    scores, ranking, reason = rank(query_covariance=None, distribution=None, bof=None)
+    assert ranking == "raw" and "covariance" in reason and "shape distribution" in reason and "capped surface" in reason
     candidates.covariance[1] = np.nan
-    scores, ranking, reason = rank(d2=None, bof=None)
+    scores, ranking, reason = rank(distribution=None, bof=None)
     assert ranking == "raw" and "reindex" in reason
 
 
 def test_a_partial_query_is_fused_with_the_bag_of_features_of_the_nearer_version():
-    """Candidates equal in eq. 9, the covariance and D2 are told apart by the bag-of-features of the query's
-    capped surface, each by the nearer of its own histogram and its partial version's; a candidate without the
+    """Candidates equal in eq. 9, the covariance and shape distribution are told apart by the bag-of-features of the
+    query's capped surface, each by the nearer of its own histogram and its partial version's; a candidate without the
     version's is compared by its own and the reason says so; a query without one (a stored shape's partial
     /similar) is fused without it."""
     from types import SimpleNamespace
@@ -301,7 +307,7 @@ def test_a_partial_query_is_fused_with_the_bag_of_features_of_the_nearer_version
                       area=1.0)
 
     def rank(bof):
-        own = QueryGlobals(bof=bof, covariance=np.zeros(length, np.float32), d2=np.full(N_BINS, 7, np.uint8))
+        own = QueryGlobals(bof=bof, covariance=np.zeros(length, np.float32), distribution=np.full(N_BINS, 7, np.uint8))
         return _ranking_scores(services, candidates, np.array([0.1, 0.1, 0.1]), np.arange(n), query, own)
 
     scores, ranking, reason = rank(as_stored(words[0]))

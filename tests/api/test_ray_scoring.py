@@ -114,7 +114,7 @@ def test_a_partial_query_label_filters_and_explain_are_the_local_ones(apps):
                  {"top_k": "3", "explain": "top"}):
         expected = _search(local, query, **form)
         got = _search(ray, query, **form)
-        # the library has histograms only (no covariance, no D2, no version's histogram): fused with the
+        # the library has histograms only (no covariance, no shape distribution, no version's histogram): fused with the
         # histogram of the query's capped surface against each candidate's own, and the reason says so
         assert expected["ranking"] == "fused" and "partial version's bag-of-features" in expected["ranking_reason"]
         _same(expected, got)

@@ -63,24 +63,26 @@ def test_too_few_or_non_finite_descriptors_are_refused():
 def test_the_robust_preset_fuses_it_and_leaving_a_descriptor_out_keeps_the_proportions():
     robust = PRESET_RANKINGS["robust"]
     assert robust.covariance_fusion == pytest.approx(0.2) and robust.fusion == robust.dna_fusion == 0.2
-    assert robust.d2_fusion == pytest.approx(0.2)
-    no_d2 = without(robust, d2=True)
-    assert (no_d2.fusion, no_d2.dna_fusion, no_d2.covariance_fusion, no_d2.d2_fusion) == pytest.approx(
+    assert robust.distribution_fusion == pytest.approx(0.2)
+    no_distribution = without(robust, distribution=True)
+    left = no_distribution
+    assert (left.fusion, left.dna_fusion, left.covariance_fusion, left.distribution_fusion) == pytest.approx(
         (0.25, 0.25, 0.25, 0))
-    no_cov = without(robust, covariance=True, d2=True)
+    no_cov = without(robust, covariance=True, distribution=True)
     assert (no_cov.fusion, no_cov.dna_fusion, no_cov.covariance_fusion) == pytest.approx((1 / 3, 1 / 3, 0))
     no_dna = without(robust, shape_dna=True)
-    assert (no_dna.fusion, no_dna.dna_fusion, no_dna.covariance_fusion, no_dna.d2_fusion) == pytest.approx(
+    assert (no_dna.fusion, no_dna.dna_fusion, no_dna.covariance_fusion, no_dna.distribution_fusion) == pytest.approx(
         (0.25, 0, 0.25, 0.25))
-    none_left = without(robust, shape_dna=True, covariance=True, d2=True)
+    none_left = without(robust, shape_dna=True, covariance=True, distribution=True)
     assert (none_left.fusion, none_left.dna_fusion, none_left.covariance_fusion) == pytest.approx((0.5, 0, 0))
     assert without(robust) is robust
     assert Ranking(covariance_fusion=0.5).fuses(has_boundary=False)
-    assert Ranking(d2_fusion=0.5).fuses(has_boundary=False) and not Ranking(d2_fusion=0.5).fuses(has_boundary=True)
+    alone = Ranking(distribution_fusion=0.5)
+    assert alone.fuses(has_boundary=False) and not alone.fuses(has_boundary=True)
     with pytest.raises(ValueError, match="covariance_fusion"):
         Ranking(fusion=0.5, dna_fusion=0.25, covariance_fusion=0.5)
-    with pytest.raises(ValueError, match="d2_fusion"):
-        Ranking(fusion=0.5, dna_fusion=0.25, covariance_fusion=0.25, d2_fusion=0.1)
+    with pytest.raises(ValueError, match="distribution_fusion"):
+        Ranking(fusion=0.5, dna_fusion=0.25, covariance_fusion=0.25, distribution_fusion=0.1)
 
 
 def test_a_partial_query_is_as_far_as_the_nearer_of_a_candidates_own_and_version_covariance():

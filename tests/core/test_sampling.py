@@ -16,8 +16,8 @@ def grid(n=40):
 
 
 def covering_radius(points, subset):
-    d2 = ((points[:, None, :] - points[subset][None, :, :]) ** 2).sum(-1)
-    return float(np.sqrt(d2.min(axis=1).max()))
+    distribution = ((points[:, None, :] - points[subset][None, :, :]) ** 2).sum(-1)
+    return float(np.sqrt(distribution.min(axis=1).max()))
 
 
 def test_same_seed_same_indices_other_seed_other_start():

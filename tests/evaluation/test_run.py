@@ -12,7 +12,7 @@ import trimesh
 
 from sparseshape import Params, describe, load_mesh
 from sparseshape import evaluation as engine
-from sparseshape.distribution import partial_d2_distances
+from sparseshape.distribution import partial_distribution_distances
 from sparseshape.evaluation import run as run_module
 from sparseshape.evaluation import tasks
 from sparseshape.evaluation.cache import StageKeys, cache_file, entry_key, load
@@ -155,20 +155,20 @@ def test_augmented_dictionaries_and_query_expansion_re_rank_the_same_queries(rep
 
 
 def test_complete_queries_fused_with_d2_alone_rank_as_its_distances_and_describe_nothing_again(report, dataset, cache):
-    from sparseshape.distribution import d2_distances, d2_histogram
+    from sparseshape.distribution import angle_distance_histogram, distribution_distances
 
     stages = ("descriptors", "dictionaries", "distributions")
     before = {stage: len(list(cache.rglob(f"{stage}/*.npz"))) for stage in stages}
-    run = dict(kinds=("complete",), cache_dir=cache, resamples=100, ranking=Ranking(d2_fusion=1.0))
+    run = dict(kinds=("complete",), cache_dir=cache, resamples=100, ranking=Ranking(distribution_fusion=1.0))
     alone = engine.run_evaluation(dataset, FAST, **run)
     after = {stage: len(list(cache.rglob(f"{stage}/*.npz"))) for stage in stages}
     assert after == {**before, "distributions": before["distributions"] + 9}  # one histogram a shape, nothing else
     meshes = sorted((dataset / "meshes").iterdir())
     files = [q["file"] for q in alone.queries]
-    histograms = {f.name: d2_histogram(load_mesh(f).vertices, load_mesh(f).faces) for f in meshes}
+    histograms = {f.name: angle_distance_histogram(load_mesh(f).vertices, load_mesh(f).faces) for f in meshes}
     labels = {q["file"]: q["class"] for q in alone.queries}
-    for q in alone.queries:  # ours is D2 alone (weight 1): its first same-class rank is the D2 distances' one
-        distances = d2_distances(histograms[q["file"]], np.stack([histograms[f] for f in files]))
+    for q in alone.queries:  # ours is the distribution alone (weight 1): its first same-class rank is its own
+        distances = distribution_distances(histograms[q["file"]], np.stack([histograms[f] for f in files]))
         order = [files[i] for i in np.lexsort((np.arange(len(files)), distances)) if files[i] != q["file"]]
         assert q["rank"]["ours"] == 1 + [labels[f] for f in order].index(q["class"])
     again = engine.run_evaluation(dataset, FAST, **run)
@@ -177,19 +177,20 @@ def test_complete_queries_fused_with_d2_alone_rank_as_its_distances_and_describe
 
 
 def test_partial_queries_fused_with_d2_alone_rank_by_d2_and_not_the_dictionaries(dataset, cache, monkeypatch):
-    """With ``partial_d2_fusion = 1`` eq. 9 weighs nothing: every partial query ranks as its D2 row (to the nearer
-    of each shape's own histogram and its version's) does, and two runs whose dictionaries differ rank alike, from
-    one D2 histogram per query, per library shape and per library shape's version."""
+    """With ``partial_distribution_fusion = 1`` eq. 9 weighs nothing: every partial query ranks as its
+    shape-distribution row (to the nearer of each shape's own histogram and its version's) does, and two runs whose
+    dictionaries differ rank alike, from one shape distribution per query, per library shape and per library shape's
+    version."""
     rows: list[np.ndarray] = []
 
     def recorded(*args):
-        rows.append(partial_d2_distances(*args))
+        rows.append(partial_distribution_distances(*args))
         return rows[-1]
 
-    monkeypatch.setattr(run_module, "partial_d2_distances", recorded)
+    monkeypatch.setattr(run_module, "partial_distribution_distances", recorded)
     params = replace(FAST, augment="holes:1")
     run = dict(kinds=("holes",), strengths=(1,), cache_dir=cache, resamples=100,
-               ranking=Ranking(partial_d2_fusion=1.0))
+               ranking=Ranking(partial_distribution_fusion=1.0))
     first = engine.run_evaluation(dataset, params, **run)
     files = [file for file, _ in run_module.read_dataset(dataset)]
     labels = np.array([label for _, label in run_module.read_dataset(dataset)])

@@ -163,7 +163,8 @@ def test_reindex_also_redescribes_shapes_stored_without_a_global_descriptor(make
             session.execute(update(Job).where(Job.id == job.id).values(status="done"))
             ShapeRepository(session).put_dictionary(
                 shape.id, target, np.zeros((10, 12)), 0.0, bof=bof, shape_dna=shape_dna, covariance=covariance,
-                version_covariance=version, d2=np.full(32, 9, np.uint8), version_d2=np.full(32, 9, np.uint8),
+                version_covariance=version, distribution=np.full(32, 9, np.uint8),
+                version_distribution=np.full(32, 9, np.uint8),
                 version_bof=version_bof,
             )
     # every shape without a histogram, a Shape-DNA, a descriptor covariance or its version's, or its version's
@@ -196,7 +197,8 @@ def test_reindex_fills_a_missing_covariance_from_the_stored_descriptors_without_
             session.execute(update(Job).where(Job.id == job.id).values(status="done"))
             ShapeRepository(session).put_dictionary(shape.id, target, np.zeros((10, 12)), 0.0, bof=histogram,
                                                     shape_dna=dna, version_covariance=np.zeros(55),
-                                                    d2=np.full(32, 9, np.uint8), version_d2=np.zeros(0, np.uint8),
+                                                    distribution=np.full(32, 9, np.uint8),
+                                                    version_distribution=np.zeros(0, np.uint8),
                                                     version_bof=np.zeros(0, np.float32))
             ids.append(shape.id)
         before = session.get(Shape, ids[0]).updated_at
@@ -217,7 +219,7 @@ def test_reindex_fills_a_missing_d2_distribution_from_the_stored_mesh_without_a_
 
     from app.store.models import Dictionary
     from sparseshape import load_mesh
-    from sparseshape.distribution import d2_histogram
+    from sparseshape.distribution import angle_distance_histogram
 
     settings = make_settings(backend)
     target = settings.params().version
@@ -235,18 +237,18 @@ def test_reindex_fills_a_missing_d2_distribution_from_the_stored_mesh_without_a_
             session.execute(update(Job).where(Job.id == job.id).values(status="done"))
             ShapeRepository(session).put_dictionary(shape.id, target, np.zeros((10, 12)), 0.0, bof=histogram,
                                                     shape_dna=dna, covariance=cov, version_covariance=cov,
-                                                    version_d2=np.zeros(0, np.uint8),
+                                                    version_distribution=np.zeros(0, np.uint8),
                                                     version_bof=np.zeros(0, np.float32))
             ids.append(shape.id)
         before = session.get(Shape, ids[0]).updated_at
     out = _cli(settings, "reindex", "--no-wait").stdout
-    assert "filled the D2 distribution of 1 shape(s)" in out and "1 shape(s) to re-describe" in out, out
+    assert "filled the shape distribution of 1 shape(s)" in out and "1 shape(s) to re-describe" in out, out
     with Session(engine) as session:
-        stored = session.scalar(select(Dictionary.d2).where(Dictionary.shape_id == ids[0]))
-        expected = d2_histogram(mesh.vertices.astype(np.float32), mesh.faces)
+        stored = session.scalar(select(Dictionary.distribution).where(Dictionary.shape_id == ids[0]))
+        expected = angle_distance_histogram(mesh.vertices.astype(np.float32), mesh.faces)
         assert np.frombuffer(stored, dtype=np.uint8).tolist() == expected.tolist()
         assert session.get(Shape, ids[0]).updated_at > before  # so that the indexes re-read it
-        assert session.scalar(select(Dictionary.d2).where(Dictionary.shape_id == ids[1])) is None
+        assert session.scalar(select(Dictionary.distribution).where(Dictionary.shape_id == ids[1])) is None
     engine.dispose()
 
 

@@ -144,9 +144,9 @@ def test_bag_of_features_rows_follow_their_shapes_and_are_zero_where_none(store)
         histogram = np.linspace(0, 1, 64, dtype=np.float32)
         version = histogram[::-1].copy()
         dna = np.linspace(12.5, 400.0, 30, dtype=np.float32)  # unit-area eigenvalues: about 4 pi i
-        d2 = np.arange(32, dtype=np.uint8) * 8
+        distribution = np.arange(32, dtype=np.uint8) * 8
         ShapeRepository(session).put_dictionary(b, "v1", np.full((10, 12), 2, dtype=np.float32), 0.0, bof=histogram,
-                                                shape_dna=dna, d2=d2, version_bof=version)
+                                                shape_dna=dna, distribution=distribution, version_bof=version)
     snap = index.refresh()
     levels = np.round(histogram * 255).astype(np.uint8)  # held as levels, 255 at the largest bin
     assert snap.bof.shape == (2, 64) and snap.bof.dtype == np.uint8  # (docs/performance.md)
@@ -155,7 +155,8 @@ def test_bag_of_features_rows_follow_their_shapes_and_are_zero_where_none(store)
     np.testing.assert_array_equal(snap.version_bof[1], levels[::-1])
     assert snap.shape_dna.dtype == np.float16 and np.isnan(snap.shape_dna[0]).all()  # Shape-DNA as float16
     np.testing.assert_array_equal(snap.shape_dna[1], dna.astype(np.float16))
-    assert snap.d2.dtype == np.uint8 and not snap.d2[0].any() and snap.d2[1].tolist() == d2.tolist()  # 0: none
+    assert snap.distribution.dtype == np.uint8 and not snap.distribution[0].any()  # 0: none
+    assert snap.distribution[1].tolist() == distribution.tolist()
     dogs = snap.select(label="dog")
     assert dogs.ids.tolist() == [b] and np.array_equal(dogs.bof[0], levels)
     index.remove(a)

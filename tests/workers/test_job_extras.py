@@ -59,24 +59,24 @@ def test_a_shape_too_small_for_a_shape_dna_is_refused_with_the_reason():
 
 
 def test_the_version_s_d2_comes_from_the_version_describe_cut(monkeypatch):
-    """The job takes the D2 of the version its dictionary learned from without cutting it again."""
+    """The job takes the shape distribution of the version its dictionary learned from without cutting it again."""
     import sparseshape.pipeline
     from sparseshape.pipeline import version_descriptors
-    from workers.describe import version_d2
+    from workers.describe import version_distribution
 
     sphere = trimesh.creation.icosphere(subdivisions=3)
     mesh = clean_mesh(sphere.vertices * [1.0, 1.2, 0.9], sphere.faces)
     description = describe(mesh, FAST)
     assert len(description.version_meshes) == 1
     np.testing.assert_array_equal(description.version_descriptors, version_descriptors(mesh, FAST))
-    cut_again = version_d2(mesh, FAST)
+    cut_again = version_distribution(mesh, FAST)
     assert cut_again.shape == (32,)
 
     def no_second_cut(*args, **kwargs):
         raise AssertionError("the version was cut again")
 
     monkeypatch.setattr(sparseshape.pipeline, "partial_versions", no_second_cut)
-    np.testing.assert_array_equal(version_d2(mesh, FAST, description), cut_again)
+    np.testing.assert_array_equal(version_distribution(mesh, FAST, description), cut_again)
 
 
 def test_the_version_s_bag_of_features_is_that_of_its_capped_surface():
