@@ -205,8 +205,9 @@ def reindex(
     Shape-DNA, a descriptor covariance or a shape distribution (described before they existed, or open shapes
     described by an earlier version, which stored none for them): until then a complete query is ranked by eq. 9
     alone, or fused without the missing one. A missing covariance is first filled from the shape's stored
-    descriptors and a missing shape distribution from its stored mesh, without a job; a missing partial version's
-    covariance or shape distribution needs the shape described again (its versions are not stored).
+    descriptors and a missing shape distribution, its own or its partial version's, from its stored mesh (the
+    version cut from it again), without a job; a missing partial version's covariance or bag-of-features needs the
+    shape described again (its versions' descriptors are not stored).
 
     Resumable: a rerun skips shapes already at the target and waits on jobs already queued. The workers
     describe with their own SPARSESHAPE_PRESET, which must be the target; the API serves only dictionaries of
@@ -244,6 +245,11 @@ def reindex(
         filled = _fill_distribution(settings, writer, target)
         if filled:
             console.print(f"filled the shape distribution of {filled} shape(s) from their stored meshes")
+    if ranking.partial_distribution_fusion > 0 and params.augment is not None:
+        filled = _fill_version_distribution(settings, writer, target, params)
+        if filled:
+            console.print(f"filled the partial version's shape distribution of {filled} shape(s), each cut from "
+                          "its stored mesh")
     if ranking.fuses(has_boundary=False):  # shapes stored without a global descriptor complete queries fuse with
         missing: ColumnElement[bool] = Dictionary.bof.is_(None)
         if ranking.dna_fusion > 0:
@@ -300,7 +306,7 @@ def _fill_covariances(settings, writer, target: str) -> int:  # type: ignore[no-
 def _fill_distribution(settings, writer, target: str) -> int:  # type: ignore[no-untyped-def]
     """Give every ready shape at ``target`` stored without a shape distribution (described before it existed, or
     before it was the angle–distance histogram) the shape distribution of its stored mesh (`sparseshape.distribution`,
-    the mesh its describe job described, held as float32): about 40 ms a shape at 10,000 vertices, no job. Returns how
+    the mesh its describe job described, held as float32): about 0.1 s a shape, no job. Returns how
     many were filled (`_fill_from_blobs`)."""
     from app.store.models import Dictionary, Shape
     from sparseshape.distribution import distribution_or_none
@@ -310,6 +316,26 @@ def _fill_distribution(settings, writer, target: str) -> int:  # type: ignore[no
         return None if histogram is None else histogram.tobytes()
 
     return _fill_from_blobs(settings, writer, target, Dictionary.distribution, Shape.mesh_key, distribution)
+
+
+def _fill_version_distribution(settings, writer, target: str, params) -> int:  # type: ignore[no-untyped-def]
+    """Give every ready shape at ``target`` stored without its partial version's shape distribution the one its
+    describe job would store (`workers.describe.version_distribution`): the version cut again from its stored mesh
+    (the same mesh gives the same version), without eigen solves or K-SVD; an empty row for a shape that has none.
+    Returns how many were filled (`_fill_from_blobs`)."""
+    from app.store.models import Dictionary, Shape
+    from sparseshape.errors import ShapeError
+    from sparseshape.mesh import clean_mesh
+    from workers.describe import version_distribution
+
+    def of_version(arrays) -> bytes | None:  # type: ignore[no-untyped-def]
+        try:
+            histogram = version_distribution(clean_mesh(arrays["vertices"], arrays["faces"]), params)
+        except ShapeError:
+            return None  # left to be described again
+        return None if histogram is None else histogram.tobytes()
+
+    return _fill_from_blobs(settings, writer, target, Dictionary.version_distribution, Shape.mesh_key, of_version)
 
 
 def _fill_from_blobs(settings, writer, target: str, column, blob_key, compute, batch: int = 500) -> int:  # type: ignore[no-untyped-def]

@@ -214,12 +214,15 @@ def test_reindex_fills_a_missing_covariance_from_the_stored_descriptors_without_
 
 
 @pytest.mark.parametrize("backend", ["sqlite"])
-def test_reindex_fills_a_missing_d2_distribution_from_the_stored_mesh_without_a_job(make_settings, backend):
+def test_reindex_fills_missing_shape_distributions_from_the_stored_mesh_without_a_job(make_settings, backend):
+    """Its own and its partial version's (cut again from the stored mesh): what an upgrade from D2 leaves NULL."""
     import numpy as np
 
     from app.store.models import Dictionary
     from sparseshape import load_mesh
     from sparseshape.distribution import angle_distance_histogram
+    from sparseshape.mesh import clean_mesh
+    from workers.describe import version_distribution
 
     settings = make_settings(backend)
     target = settings.params().version
@@ -237,17 +240,21 @@ def test_reindex_fills_a_missing_d2_distribution_from_the_stored_mesh_without_a_
             session.execute(update(Job).where(Job.id == job.id).values(status="done"))
             ShapeRepository(session).put_dictionary(shape.id, target, np.zeros((10, 12)), 0.0, bof=histogram,
                                                     shape_dna=dna, covariance=cov, version_covariance=cov,
-                                                    version_distribution=np.zeros(0, np.uint8),
                                                     version_bof=np.zeros(0, np.float32))
             ids.append(shape.id)
         before = session.get(Shape, ids[0]).updated_at
     out = _cli(settings, "reindex", "--no-wait").stdout
     assert "filled the shape distribution of 1 shape(s)" in out and "1 shape(s) to re-describe" in out, out
+    assert "filled the partial version's shape distribution of 1 shape(s)" in out, out
     with Session(engine) as session:
         stored = session.scalar(select(Dictionary.distribution).where(Dictionary.shape_id == ids[0]))
         expected = angle_distance_histogram(mesh.vertices.astype(np.float32), mesh.faces)
         assert np.frombuffer(stored, dtype=np.uint8).tolist() == expected.tolist()
         assert session.get(Shape, ids[0]).updated_at > before  # so that the indexes re-read it
+        version = session.scalar(select(Dictionary.version_distribution).where(Dictionary.shape_id == ids[0]))
+        stored_mesh = clean_mesh(mesh.vertices.astype(np.float32), mesh.faces)
+        assert version == version_distribution(stored_mesh, settings.params()).tobytes()
+        assert session.scalar(select(Dictionary.version_distribution).where(Dictionary.shape_id == ids[1])) is None
         assert session.scalar(select(Dictionary.distribution).where(Dictionary.shape_id == ids[1])) is None
     engine.dispose()
 
