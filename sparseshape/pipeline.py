@@ -317,7 +317,8 @@ class ShapeDescription:
         None without it, and from `describe_query`).
     version_meshes : tuple of Mesh
         The partial versions themselves (`partial_versions`; empty without ``Params.augment`` and from
-        `describe_query`), for what else is taken of them (the service's D2 of the version) without a second cut.
+        `describe_query`), for what else is taken of them (the service's shape distribution of the version)
+        without a second cut.
     global_features : GlobalFeatures or None
         The HKS bag-of-features and Shape-DNA of the largest piece (`sparseshape.bof.global_descriptors`, what a
         complete query is fused with), from this description's own eigen solve: given where that solve was of

@@ -306,7 +306,7 @@ def _fill_covariances(settings, writer, target: str) -> int:  # type: ignore[no-
 def _fill_distribution(settings, writer, target: str) -> int:  # type: ignore[no-untyped-def]
     """Give every ready shape at ``target`` stored without a shape distribution (described before it existed, or
     before it was the angle–distance histogram) the shape distribution of its stored mesh (`sparseshape.distribution`,
-    the mesh its describe job described, held as float32): about 0.1 s a shape, no job. Returns how
+    the mesh its describe job described, held as float32): about 40 ms a shape, no job. Returns how
     many were filled (`_fill_from_blobs`)."""
     from app.store.models import Dictionary, Shape
     from sparseshape.distribution import distribution_or_none
