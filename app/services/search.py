@@ -429,7 +429,7 @@ def _partial_scores(
     ``partial_distribution_fusion`` and ``partial_bof_fusion`` ``fuse(eq. 9, covariance distance,
     partial_covariance_fusion, also=[(shape-distribution distance, partial_distribution_fusion), (bag-of-features
     distance, partial_bof_fusion)])``, each distance to the nearer of the candidate's own descriptor and its partial
-    version's (`sparseshape.covariance. partial_distances`, `sparseshape.distribution.partial_distribution_distances`,
+    version's (`sparseshape.covariance.partial_distances`, `sparseshape.distribution.partial_distribution_distances`,
     `sparseshape.bof.partial_l1_distances` with the histogram of the query's capped surface; its own alone for a
     candidate stored before the version's existed, which the reason then says). Where the query or some candidate has no
     such descriptor, that row is left out (the others keep their weights, eq. 9 the rest) and the reason says so;
