@@ -319,9 +319,10 @@ def _fill_distribution(settings, writer, target: str) -> int:  # type: ignore[no
 
 
 def _fill_version_distribution(settings, writer, target: str, params) -> int:  # type: ignore[no-untyped-def]
-    """Give every ready shape at ``target`` stored without its partial version's shape distribution the one its
-    describe job would store (`workers.describe.version_distribution`): the version cut again from its stored mesh
-    (the same mesh gives the same version), without eigen solves or K-SVD; an empty row for a shape that has none.
+    """Give every ready shape at ``target`` stored without its partial version's shape distribution the one
+    `workers.describe.version_distribution` makes of its stored mesh: the version cut again (the mesh its describe
+    job cut, held as float32, as `_fill_distribution` reads it), without eigen solves or K-SVD; an empty row for a
+    shape that has none.
     Returns how many were filled (`_fill_from_blobs`)."""
     from app.store.models import Dictionary, Shape
     from sparseshape.errors import ShapeError

@@ -395,7 +395,7 @@ def _partial_queries(
     ]
     with run.timed("partial queries"):
         results = run.map(query_task, tasks, "partial queries")
-    partial_d2 = _partial_distributions(run, database, db_distributions, [task[0] for task in tasks])
+    partial_distributions = _partial_distributions(run, database, db_distributions, [task[0] for task in tasks])
     versions = _PartialGlobals.of(database, run.ranking, shipped_bof)
     labels = np.array([s.label for s, _ in database])
     walks = run.ranking.diffusion > 0 and run.ranking.diffusion_partial
@@ -422,7 +422,7 @@ def _partial_queries(
                 also = _global_rows(run.ranking, dna, covariance)
                 ours = fuse(ours, bof, run.ranking.fusion, exclude=i, also=also, scale=run.ranking.fusion_scale)
             elif run.ranking.fuses(has_boundary=True):  # the covariance and distribution, each to the nearer version
-                rows = _partial_rows(run.ranking, covariance, partial_d2, position, level["strength"])
+                rows = _partial_rows(run.ranking, covariance, partial_distributions, position, level["strength"])
                 rows += versions.rows(run.ranking, level)
                 # the source stays among the candidates the rows are scaled over, as in a service that holds it
                 # and a leave-one-out check that drops it from the ranking only (bench.service_parity, issue 13)
